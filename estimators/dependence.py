@@ -1,0 +1,65 @@
+"""The joint law of the two modules' errors: calibrated marginals, dependent errors.
+
+Dependence is a value of its own, not state hidden on a module: the same marginals can be
+coupled with any correlation, and that coupling is what the marginal reports leave out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GaussianErrorLaw:
+    """Bivariate normal law of (e_p, e_v) built from two standard normals.
+
+    e_p = sigma_p z1 and e_v = sigma_v (rho z1 + sqrt(1 - rho^2) z2). The form needs no
+    Cholesky factorisation, so |rho| = 1 (a degenerate law) is valid.
+
+    Attributes:
+        sigma_p: Standard deviation of the position error [m].
+        sigma_v: Standard deviation of the velocity error [m/s].
+        rho: Correlation of the two errors, in [-1, 1].
+    """
+
+    sigma_p: float = 0.30
+    sigma_v: float = 0.20
+    rho: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.sigma_p > 0 and np.isfinite(self.sigma_p)):
+            raise ValueError(f"sigma_p must be a positive finite number, got {self.sigma_p}")
+        if not (self.sigma_v > 0 and np.isfinite(self.sigma_v)):
+            raise ValueError(f"sigma_v must be a positive finite number, got {self.sigma_v}")
+        if not (-1.0 <= self.rho <= 1.0):
+            raise ValueError(f"rho must lie in [-1, 1], got {self.rho}")
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The 2x2 covariance of (e_p, e_v) [m^2, m^2/s, m^2/s^2]."""
+        cpv = self.rho * self.sigma_p * self.sigma_v
+        return np.array([[self.sigma_p**2, cpv], [cpv, self.sigma_v**2]])
+
+    def composed_variance(self, horizon: np.ndarray | float) -> np.ndarray:
+        """True variance of e_h = e_p + h e_v at horizon h [s] (the paper's Eq. 3) [m^2]."""
+        h = np.asarray(horizon, dtype=float)
+        sp, sv = self.sigma_p, self.sigma_v
+        return sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv
+
+    def from_standard_normals(
+        self, z1: np.ndarray, z2: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Map standard normals (z1, z2) to errors (e_p, e_v), elementwise.
+
+        The same (z1, z2) serve every rho: this is what makes trials matched.
+        """
+        e_p = self.sigma_p * z1
+        e_v = self.sigma_v * (self.rho * z1 + np.sqrt(1.0 - self.rho * self.rho) * z2)
+        return e_p, e_v
+
+    def sample(self, rng: np.random.Generator, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Draw `size` error pairs (e_p, e_v) from `rng`."""
+        z = rng.standard_normal((2, size))
+        return self.from_standard_normals(z[0], z[1])

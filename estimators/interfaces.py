@@ -1,0 +1,279 @@
+"""Uncertainty interfaces: from the marginal reports to a predictive law at horizon h.
+
+Each interface is one class and one registration. An interface sees the two marginal
+reports and only the evidence it is allowed (the true correlation for the oracle, a
+calibration set for the empirical estimate, a declared bound for the budget). The names in
+the registry are the names the command line accepts; ``budget`` takes a parameter, written
+``budget:RB``.
+"""
+
+from __future__ import annotations
+
+import difflib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+from estimators.modules import MarginalReport
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class GaussianPrediction:
+    """A Gaussian predictive law N(mean, variance) of a future position.
+
+    Attributes:
+        mean: Predicted mean [m] (array or scalar).
+        variance: Predicted variance [m^2], broadcastable against `mean`.
+    """
+
+    mean: np.ndarray
+    variance: np.ndarray
+
+    @property
+    def std(self) -> np.ndarray:
+        """Predicted standard deviation [m]."""
+        return np.sqrt(self.variance)
+
+    def central_interval(self, level: float) -> tuple[np.ndarray, np.ndarray]:
+        """The central interval holding probability `level` [m]."""
+        half = ndtri(0.5 * (1.0 + level)) * self.std
+        return self.mean - half, self.mean + half
+
+    def probability_within(self, radius: float) -> np.ndarray:
+        """P(|Y| <= radius) under this law: the conflict risk for a zone at 0."""
+        s = self.std
+        return ndtr((radius - self.mean) / s) - ndtr((-radius - self.mean) / s)
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What an interface may draw on besides the marginal reports.
+
+    Attributes:
+        rho: The true error correlation (only the oracle reads it).
+        calibration_errors: Array (n_cal, 2) of synchronised (e_p, e_v) calibration errors
+            drawn separately from any test data (only the empirical interface reads it).
+    """
+
+    rho: float | None = None
+    calibration_errors: np.ndarray | None = None
+
+
+class Interface(ABC):
+    """An uncertainty interface: marginal reports (plus evidence) -> predictive law.
+
+    Subclasses set `kind`, implement `composed_variance` (the variance of e_p + h e_v that
+    the interface assumes) and `assumed_covariance`, and register with `@register`.
+    """
+
+    kind: ClassVar[str]
+    takes_parameter: ClassVar[bool] = False
+    needs: ClassVar[frozenset[str]] = frozenset()
+
+    def __init__(self, reports: MarginalReport) -> None:
+        self.reports = reports
+
+    @property
+    def name(self) -> str:
+        """Registry name, as the command line and the result rows write it."""
+        return self.kind
+
+    @abstractmethod
+    def composed_variance(self, horizon: np.ndarray | float) -> np.ndarray:
+        """Variance the interface assigns to e_p + h e_v at horizon h [s] [m^2]."""
+
+    @abstractmethod
+    def assumed_covariance(self, horizon: float) -> np.ndarray:
+        """The 2x2 (e_p, e_v) covariance the interface implicitly assumes at horizon h."""
+
+    def predict(
+        self, p_hat: np.ndarray, v_hat: np.ndarray, horizon: np.ndarray | float
+    ) -> GaussianPrediction:
+        """Predictive law of the position after horizon h: N(p_hat + h v_hat, s_I(h)^2)."""
+        h = np.asarray(horizon, dtype=float)
+        return GaussianPrediction(mean=p_hat + h * v_hat, variance=self.composed_variance(h))
+
+    def __repr__(self) -> str:
+        return f"<interface {self.name}>"
+
+
+INTERFACES: dict[str, type[Interface]] = {}
+
+
+def register(cls: type[Interface]) -> type[Interface]:
+    """Add an interface class to the registry under its `kind`."""
+    INTERFACES[cls.kind] = cls
+    return cls
+
+
+def _cov(sp: float, sv: float, cpv: float) -> np.ndarray:
+    return np.array([[sp * sp, cpv], [cpv, sv * sv]])
+
+
+@register
+class Independence(Interface):
+    """Assumes independent errors: s^2 = sigma_p^2 + h^2 sigma_v^2 (paper Eq. 4)."""
+
+    kind = "independence"
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        return sp * sp + h * h * sv * sv
+
+    def assumed_covariance(self, horizon):
+        return _cov(self.reports.sigma_p, self.reports.sigma_v, 0.0)
+
+
+@register
+class Oracle(Interface):
+    """Knows the true correlation: s^2 = sigma_p^2 + h^2 sigma_v^2 + 2 h rho sigma_p sigma_v."""
+
+    kind = "oracle"
+    needs = frozenset({"rho"})
+
+    def __init__(self, reports: MarginalReport, rho: float) -> None:
+        super().__init__(reports)
+        self.rho = float(rho)
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        return sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv
+
+    def assumed_covariance(self, horizon):
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        return _cov(sp, sv, self.rho * sp * sv)
+
+
+@register
+class Empirical(Interface):
+    """Sample covariance C of a calibration set: s^2 = C_pp + h^2 C_vv + 2 h C_pv."""
+
+    kind = "empirical"
+    needs = frozenset({"calibration_errors"})
+
+    def __init__(self, reports: MarginalReport, calibration_errors: np.ndarray) -> None:
+        super().__init__(reports)
+        errors = np.asarray(calibration_errors, dtype=float)
+        if errors.ndim != 2 or errors.shape[1] != 2 or errors.shape[0] < 3:
+            raise ValueError("empirical needs an (n_cal, 2) calibration set with n_cal >= 3")
+        self.covariance = np.cov(errors, rowvar=False, ddof=1)
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        c = self.covariance
+        return c[0, 0] + h * h * c[1, 1] + 2.0 * h * c[0, 1]
+
+    def assumed_covariance(self, horizon):
+        return self.covariance.copy()
+
+
+@register
+class Robust(Interface):
+    """Dependence-robust Cauchy-Schwarz bound: s^2 = (sigma_p + |h| sigma_v)^2 (paper Eq. 6)."""
+
+    kind = "robust"
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        s = self.reports.sigma_p + np.abs(h) * self.reports.sigma_v
+        return s * s
+
+    def assumed_covariance(self, horizon):
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        return _cov(sp, sv, np.sign(horizon) * sp * sv if horizon != 0 else sp * sv)
+
+
+@register
+class Budget(Interface):
+    """Declared bound |rho| <= RB: s^2 = sigma_p^2 + h^2 sigma_v^2 + 2 |h| RB sigma_p sigma_v.
+
+    The upper end of the paper's Eq. 5; RB = 1 is the robust bound, RB = 0 independence.
+    """
+
+    kind = "budget"
+    takes_parameter = True
+
+    def __init__(self, reports: MarginalReport, bound: float) -> None:
+        super().__init__(reports)
+        if not (0.0 <= bound <= 1.0) or not np.isfinite(bound):
+            raise ValueError(f"budget bound RB must lie in [0, 1], got {bound}")
+        self.bound = float(bound)
+
+    @property
+    def name(self) -> str:
+        return f"budget:{self.bound:g}"
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        return sp * sp + h * h * sv * sv + 2.0 * np.abs(h) * self.bound * sp * sv
+
+    def assumed_covariance(self, horizon):
+        sp, sv = self.reports.sigma_p, self.reports.sigma_v
+        sign = np.sign(horizon) if horizon != 0 else 1.0
+        return _cov(sp, sv, sign * self.bound * sp * sv)
+
+
+PAPER_INTERFACES: tuple[str, ...] = ("independence", "empirical", "oracle", "robust")
+
+
+def available_interfaces() -> list[str]:
+    """Names the registry accepts, parameterised ones written with their placeholder."""
+    return [f"{k}:RB" if c.takes_parameter else k for k, c in INTERFACES.items()]
+
+
+def parse_interface_name(name: str) -> tuple[str, float | None]:
+    """Split and check an interface name such as ``oracle`` or ``budget:0.5``.
+
+    Raises:
+        ValueError: unknown name (naming the valid ones and the closest match), or a
+            missing, extra or malformed parameter.
+    """
+    kind, sep, arg = name.strip().partition(":")
+    cls = INTERFACES.get(kind)
+    valid = ", ".join(available_interfaces())
+    if cls is None:
+        close = difflib.get_close_matches(kind, list(INTERFACES), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise ValueError(f"unknown interface '{name}'{hint}; valid: {valid}")
+    if not cls.takes_parameter:
+        if sep:
+            raise ValueError(f"interface '{kind}' takes no parameter, got '{name}'")
+        return kind, None
+    if not arg:
+        raise ValueError(f"interface '{kind}' needs a parameter, e.g. '{kind}:0.5'")
+    try:
+        value = float(arg)
+    except ValueError:
+        raise ValueError(f"interface '{name}': parameter '{arg}' is not a number") from None
+    if not np.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"interface '{name}': bound RB must lie in [0, 1]")
+    return kind, value
+
+
+def canonical_interface_name(name: str) -> str:
+    """The registry's spelling of an interface name (``budget:0.50`` -> ``budget:0.5``)."""
+    kind, param = parse_interface_name(name)
+    return kind if param is None else f"{kind}:{param:g}"
+
+
+def make_interface(name: str, reports: MarginalReport, evidence: Evidence) -> Interface:
+    """Build the interface `name` from the marginal reports and the evidence it may use."""
+    kind, param = parse_interface_name(name)
+    cls = INTERFACES[kind]
+    kwargs = {}
+    for field in sorted(cls.needs):
+        value = getattr(evidence, field)
+        if value is None:
+            raise ValueError(f"interface '{kind}' needs evidence '{field}'")
+        kwargs[field] = value
+    if cls.takes_parameter:
+        return cls(reports, param)
+    return cls(reports, **kwargs)

@@ -1,0 +1,44 @@
+"""The crossing scenario: every constant of the closed-loop protocol, with units."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class CrossingScenario:
+    """Geometry, kinematics and limits of one crossing trial (paper, Sec. IV-B).
+
+    The robot drives along +x on y = 0, the obstacle along +y on x = 0. A collision is a
+    relative position within `collision_half_width` on both axes.
+    """
+
+    robot_start_x: float = -3.0  # [m]
+    goal_x: float = 3.0  # [m]
+    speed: float = 1.0  # robot speed when it goes [m/s]
+    dt: float = 0.2  # control step [s]
+    collision_half_width: float = 0.30  # |dx| <= w and |dy| <= w is a collision [m]
+    commit_x: float = 0.30  # past this x the robot no longer stops [m]
+    obstacle_y_min: float = -4.0  # obstacle start y ~ U[min, max] [m]
+    obstacle_y_max: float = -0.5  # [m]
+    obstacle_speed_min: float = 0.5  # obstacle speed ~ U[min, max] [m/s]
+    obstacle_speed_max: float = 1.0  # [m/s]
+    max_steps: int = 150  # steps before a timeout [steps]
+    goal_tolerance: float = 1e-9  # the goal counts as reached within this [m]
+
+    @property
+    def step_length(self) -> float:
+        """Distance the robot covers in one step when it goes [m]."""
+        return self.speed * self.dt
+
+    def reached_goal(self, robot_x):
+        """True where the robot is at the goal (within the tolerance)."""
+        return robot_x >= self.goal_x - self.goal_tolerance
+
+    def overlaps(self, robot_x, obstacle_y):
+        """Discrete collision test of the boxes at one instant (robot on y=0, obstacle on x=0)."""
+        w = self.collision_half_width
+        return (abs(robot_x) <= w) & (abs(obstacle_y) <= w)
+
+
+PAPER_SCENARIO = CrossingScenario()
