@@ -151,6 +151,12 @@ class Oracle(Interface):
         return _cov(sp, sv, self.rho * sp * sv)
 
 
+def sample_covariance(errors: np.ndarray) -> np.ndarray:
+    """Unbiased sample covariance (ddof = 1) of (..., n, 2) errors, batched: (..., 2, 2)."""
+    centred = errors - errors.mean(axis=-2, keepdims=True)
+    return np.einsum("...ni,...nj->...ij", centred, centred) / (errors.shape[-2] - 1)
+
+
 @register
 class Empirical(Interface):
     """Sample covariance C of a calibration set: s^2 = C_pp + h^2 C_vv + 2 h C_pv."""
@@ -163,7 +169,7 @@ class Empirical(Interface):
         errors = np.asarray(calibration_errors, dtype=float)
         if errors.ndim != 2 or errors.shape[1] != 2 or errors.shape[0] < 3:
             raise ValueError("empirical needs an (n_cal, 2) calibration set with n_cal >= 3")
-        self.covariance = np.cov(errors, rowvar=False, ddof=1)
+        self.covariance = sample_covariance(errors)
 
     def composed_variance(self, horizon):
         h = np.asarray(horizon, dtype=float)

@@ -12,7 +12,7 @@ import numpy as np
 
 from estimators import GaussianErrorLaw, Interface
 from planners import CrossingController
-from sim.collision import swept_overlap
+from sim.collision import may_overlap_in_step, swept_overlap
 from sim.composition import Condition, deploy_interface
 from sim.outcomes import NO_COLLISION, TrialOutcomes
 from sim.randomness import TRIAL_BLOCK, TrialDraws
@@ -60,7 +60,7 @@ def run_chunk(
             new_hit = hit & ~collided[idx]
             first[idx[new_hit]] = k
             collided[idx[hit]] = True
-        near = (np.abs(x_new) <= w + step_length) & (np.abs(y_new) <= w + dy[idx])
+        near = may_overlap_in_step(x_new, y_new, step_length, dy[idx], w)
         if near.any():
             j = np.flatnonzero(near)
             sw = swept_overlap(x[j], x_new[j], y[j], y_new[j], w)
@@ -113,6 +113,49 @@ def run_batch(
         draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
         for i, (law, interface, controller) in enumerate(deployed):
             parts[i].append(run_chunk(draws, law, interface, controller, scenario))
+        if on_chunk is not None:
+            on_chunk(draws.n_trials)
+    return [TrialOutcomes.concatenate(p) for p in parts]
+
+
+def run_world_batch(
+    conditions: Sequence[Condition],
+    trials: int,
+    *,
+    seed: int,
+    sigma_p: float,
+    sigma_v: float,
+    radius: float,
+    n_cal: int,
+    scenario: CrossingScenario,
+    first_trial: int = 0,
+    on_chunk: Callable[[int], None] | None = None,
+) -> list[TrialOutcomes]:
+    """The same batch as `run_batch`, one trial at a time in the pymunk world (reference)."""
+    from sim.world import run_trial  # pymunk is only needed by this engine
+
+    deployed = []
+    for c in conditions:
+        law = GaussianErrorLaw(sigma_p, sigma_v, c.rho)
+        controller = CrossingController(
+            alpha=c.alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
+        )
+        deployed.append((law, deploy_interface(c.interface, law, seed, n_cal), controller))
+    parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
+    stop = first_trial + trials
+    for start in range(first_trial, stop, TRIAL_BLOCK):
+        draws = TrialDraws(seed, start, min(start + TRIAL_BLOCK, stop), scenario)
+        for j in range(draws.n_trials):
+            def normals(k, j=j):
+                z = draws.normals(k)
+                return z[0, j], z[1, j]
+
+            for i, (law, interface, controller) in enumerate(deployed):
+                run = run_trial(
+                    draws.obstacle_y0[j], draws.obstacle_speed[j], normals,
+                    law, interface, controller, scenario,
+                )
+                parts[i].append(run.outcome)
         if on_chunk is not None:
             on_chunk(draws.n_trials)
     return [TrialOutcomes.concatenate(p) for p in parts]

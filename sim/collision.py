@@ -38,3 +38,12 @@ def swept_overlap(x_start, x_end, y_start, y_end, half_width: float) -> np.ndarr
         np.abs(np.asarray(y_end)) <= half_width
     )
     return (np.maximum(xlo, ylo) <= np.minimum(xhi, yhi)) | end_inside
+
+
+def may_overlap_in_step(x_end, y_end, dx, dy, half_width: float):
+    """Cheap necessary condition for `swept_overlap`: the step's end is within reach.
+
+    A path that enters the box during a step ends within |dx| (|dy|) of it on each axis,
+    so trials failing this test need no exact check.
+    """
+    return (np.abs(x_end) <= half_width + np.abs(dx)) & (np.abs(y_end) <= half_width + np.abs(dy))
