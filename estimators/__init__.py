@@ -8,22 +8,21 @@ composed future position.
 
 from estimators.dependence import GaussianErrorLaw
 from estimators.interfaces import (
-    PAPER_INTERFACES,
-    canonical_interface_name,
     INTERFACES,
+    PAPER_INTERFACES,
     Evidence,
     GaussianPrediction,
     Interface,
     available_interfaces,
+    canonical_interface_name,
     make_interface,
     parse_interface_name,
 )
 from estimators.modules import MarginalReport, PositionEstimator, VelocityEstimator
 
 __all__ = [
-    "PAPER_INTERFACES",
-    "canonical_interface_name",
     "INTERFACES",
+    "PAPER_INTERFACES",
     "Evidence",
     "GaussianErrorLaw",
     "GaussianPrediction",
@@ -32,6 +31,7 @@ __all__ = [
     "PositionEstimator",
     "VelocityEstimator",
     "available_interfaces",
+    "canonical_interface_name",
     "make_interface",
     "parse_interface_name",
 ]

@@ -182,7 +182,7 @@ class Empirical(Interface):
 
 @register
 class Robust(Interface):
-    """Dependence-robust Cauchy-Schwarz bound: s^2 = (sigma_p + |h| sigma_v)^2 (paper Eq. 6)."""
+    """Dependence-robust Cauchy-Schwarz bound: s^2 = (sigma_p + |h| sigma_v)^2 (paper Eq. 7)."""
 
     kind = "robust"
 
@@ -200,7 +200,7 @@ class Robust(Interface):
 class Budget(Interface):
     """Declared bound |rho| <= RB: s^2 = sigma_p^2 + h^2 sigma_v^2 + 2 |h| RB sigma_p sigma_v.
 
-    The upper end of the paper's Eq. 5; RB = 1 is the robust bound, RB = 0 independence.
+    The upper end of the paper's Eq. 6; RB = 1 is the robust bound, RB = 0 independence.
     """
 
     kind = "budget"

@@ -146,14 +146,20 @@ def run_world_batch(
     for start in range(first_trial, stop, TRIAL_BLOCK):
         draws = TrialDraws(seed, start, min(start + TRIAL_BLOCK, stop), scenario)
         for j in range(draws.n_trials):
-            def normals(k, j=j):
+
+            def normals(k, j=j, draws=draws):
                 z = draws.normals(k)
                 return z[0, j], z[1, j]
 
             for i, (law, interface, controller) in enumerate(deployed):
                 run = run_trial(
-                    draws.obstacle_y0[j], draws.obstacle_speed[j], normals,
-                    law, interface, controller, scenario,
+                    draws.obstacle_y0[j],
+                    draws.obstacle_speed[j],
+                    normals,
+                    law,
+                    interface,
+                    controller,
+                    scenario,
                 )
                 parts[i].append(run.outcome)
         if on_chunk is not None:

@@ -75,7 +75,10 @@ def aggregate(outcomes: TrialOutcomes, dt: float) -> dict[str, float | int]:
     """
     n = len(outcomes)
     out: dict[str, float | int] = {"trials": n}
-    for key, flags in (("collisions", outcomes.collided), ("swept_collisions", outcomes.swept_collided)):
+    for key, flags in (
+        ("collisions", outcomes.collided),
+        ("swept_collisions", outcomes.swept_collided),
+    ):
         count = int(np.count_nonzero(flags))
         p = count / n if n else float("nan")
         out[key] = count

@@ -1,0 +1,579 @@
+"""The `composim` command line: the one module of sim that may import viz.
+
+Every command parses and checks its options first (bad input: one line on stderr, exit 2,
+nothing written), runs, then renders rows as a table, JSON or CSV on stdout. Progress and
+timings go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+from estimators.interfaces import (
+    INTERFACES,
+    PAPER_INTERFACES,
+    canonical_interface_name,
+)
+from sim import options as opt
+from sim.options import UsageError
+from sim.output import Column, fixed, percent, to_csv, to_json, to_table
+from sim.randomness import DEFAULT_SEED
+from sim.scenario import PAPER_SCENARIO
+
+PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise UsageError(message)
+
+
+def log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- options
+
+
+def _add_common(p: argparse.ArgumentParser, *, out: bool = True) -> None:
+    p.add_argument("--seed", default=str(DEFAULT_SEED), help="root seed (default %(default)s)")
+    p.add_argument("--format", default="table", help="table | json | csv (default table)")
+    if out:
+        p.add_argument("--out", help="write a run directory here")
+        p.add_argument("--force", action="store_true", help="replace an existing output")
+
+
+def _add_model(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sigma-p", default="0.30", help="position error std [m] (default 0.30)")
+    p.add_argument("--sigma-v", default="0.20", help="velocity error std [m/s] (default 0.20)")
+
+
+def _format(args) -> str:
+    if args.format not in ("table", "json", "csv"):
+        raise UsageError(f"--format: '{args.format}' is not one of table, json, csv")
+    return args.format
+
+
+def _seed(args) -> int:
+    return opt.number("--seed", args.seed, lo=0, hi=2**63 - 1, kind=int)
+
+
+def _rho(text: str) -> tuple[float, ...]:
+    return opt.number_list("--rho", text, lo=-1.0, hi=1.0)[0]
+
+
+def _interfaces(text: str, allow_all: bool = False) -> tuple[str, ...]:
+    if allow_all and text.strip() == "all":
+        return (*PAPER_INTERFACES,)
+    return opt.name_list("--interface", text, canonical_interface_name)
+
+
+def _sigma(option: str, text: str) -> float:
+    return opt.number(option, text, lo=0.0, lo_open=True)
+
+
+def _emit(args, document: dict, columns: list[Column]) -> None:
+    fmt = args.format
+    if fmt == "json":
+        sys.stdout.write(to_json(document))
+    elif fmt == "csv":
+        sys.stdout.write(to_csv(document["rows"]))
+    else:
+        sys.stdout.write(to_table(document["rows"], columns))
+
+
+def _rrd_path(args) -> Path | None:
+    if getattr(args, "rrd", None) is None:
+        return None
+    from sim.rundir import check_new_output
+
+    path = Path(args.rrd)
+    if path.is_dir():
+        raise UsageError(f"--rrd: '{path}' is a directory, not a file")
+    check_new_output(path, args.force, "recording")
+    return path
+
+
+# ----------------------------------------------------------------------------- openloop
+
+
+def openloop_config(args):
+    from sim.openloop import OpenLoopConfig
+
+    _, level_texts = opt.number_list(
+        "--levels", args.levels, lo=0.0, hi=1.0, lo_open=True, hi_open=True
+    )
+    return OpenLoopConfig(
+        rho=_rho(args.rho),
+        interfaces=_interfaces(args.interface),
+        sigma_p=_sigma("--sigma-p", args.sigma_p),
+        sigma_v=_sigma("--sigma-v", args.sigma_v),
+        horizon=opt.number("--horizon", args.horizon),
+        samples=opt.number("--samples", args.samples, lo=1, kind=int),
+        n_cal=opt.number("--n-cal", args.n_cal, lo=3, kind=int),
+        levels=level_texts,
+        seed=_seed(args),
+        radius=opt.number("--radius", args.radius, lo=0.0, lo_open=True),
+    )
+
+
+def openloop_columns(config) -> list[Column]:
+    cols: list[Column] = [
+        ("rho", lambda r: f"{r['rho']:+.2f}"),
+        ("interface", lambda r: r["interface"]),
+        ("pos cov95", lambda r: percent(r["component_coverage"]["position"])),
+        ("vel cov95", lambda r: percent(r["component_coverage"]["velocity"])),
+    ]
+    for lv in config.levels:
+        cols.append((f"cov@{lv}", lambda r, lv=lv: percent(r["coverage"][lv])))
+    cols.append(
+        (
+            f"analytic@{config.levels[-1]}",
+            lambda r: percent(r["analytic_coverage"][config.levels[-1]]),
+        )
+    )
+    cols += [
+        ("NLL", lambda r: fixed(3)(r["nll"])),
+        ("Brier", lambda r: fixed(3)(r["brier"])),
+        ("ECE", lambda r: fixed(3)(r["ece"])),
+    ]
+    return cols
+
+
+def cmd_openloop(args) -> int:
+    from dataclasses import asdict
+
+    from sim.openloop import run_openloop
+
+    _format(args)
+    config = openloop_config(args)
+    rrd = _rrd_path(args)
+    run = _open_run(args, "openloop", asdict(config))
+    t0 = time.perf_counter()
+    rows = run_openloop(config)
+    log(f"openloop: {len(rows)} rows in {time.perf_counter() - t0:.2f} s")
+    document = {"config": asdict(config), "rows": rows}
+    _emit(args, document, openloop_columns(config))
+    if rrd is not None:
+        from viz.batch_recording import record_openloop
+
+        record_openloop(rrd, config, rows)
+    if run is not None:
+        _write_summaries(run, rows, openloop_columns(config))
+        run.timing("openloop", time.perf_counter() - t0)
+        run.finish()
+    return 0
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def calibration_config(args):
+    from sim.calibration import CalibrationStudyConfig
+
+    return CalibrationStudyConfig(
+        rho=_rho(args.rho),
+        n_cal=opt.number_list("--n-cal", args.n_cal, lo=3, kind=int)[0],
+        reps=opt.number("--reps", args.reps, lo=1, kind=int),
+        tolerance=opt.number("--tolerance", args.tolerance, lo=0.0, hi=1.0, lo_open=True),
+        sigma_p=_sigma("--sigma-p", args.sigma_p),
+        sigma_v=_sigma("--sigma-v", args.sigma_v),
+        horizon=opt.number("--horizon", args.horizon),
+        test_samples=opt.number("--test-samples", args.test_samples, lo=1, kind=int),
+        seed=_seed(args),
+    )
+
+
+CALIBRATION_COLUMNS: list[Column] = [
+    ("rho", lambda r: f"{r['rho']:+.2f}"),
+    ("n_cal", lambda r: r["n_cal"]),
+    ("reps", lambda r: r["reps"]),
+    ("within tol", lambda r: percent(r["fraction_within_tolerance"])),
+    ("analytic 5%", lambda r: percent(r["analytic_coverage_quantiles"]["0.05"])),
+    ("analytic 50%", lambda r: percent(r["analytic_coverage_quantiles"]["0.5"])),
+    ("analytic 95%", lambda r: percent(r["analytic_coverage_quantiles"]["0.95"])),
+    ("test 5%", lambda r: percent(r["test_coverage_quantiles"]["0.05"])),
+    ("test 50%", lambda r: percent(r["test_coverage_quantiles"]["0.5"])),
+    ("test 95%", lambda r: percent(r["test_coverage_quantiles"]["0.95"])),
+]
+
+
+def cmd_calibration(args) -> int:
+    from dataclasses import asdict
+
+    from sim.calibration import run_calibration_study
+
+    _format(args)
+    config = calibration_config(args)
+    run = _open_run(args, "calibration", asdict(config))
+    t0 = time.perf_counter()
+    rows = run_calibration_study(config)
+    log(f"calibration: {len(rows)} rows in {time.perf_counter() - t0:.2f} s")
+    _emit(args, {"config": asdict(config), "rows": rows}, CALIBRATION_COLUMNS)
+    if run is not None:
+        _write_summaries(run, rows, CALIBRATION_COLUMNS)
+        run.timing("calibration", time.perf_counter() - t0)
+        run.finish()
+    return 0
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def _scenario(args):
+    from dataclasses import replace
+
+    max_steps = opt.number("--max-steps", args.max_steps, lo=1, hi=100_000, kind=int)
+    return replace(PAPER_SCENARIO, max_steps=max_steps)
+
+
+def closedloop_config(args):
+    from sim.closedloop import ClosedLoopConfig
+
+    engine = args.engine
+    if engine not in ("batch", "pymunk"):
+        raise UsageError(f"--engine: '{engine}' is not one of batch, pymunk")
+    return ClosedLoopConfig(
+        rho=_rho(args.rho),
+        interfaces=_interfaces(args.interface),
+        alpha=opt.number_list("--alpha", args.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)[0],
+        trials=opt.number("--trials", args.trials, lo=1, kind=int),
+        seed=_seed(args),
+        radius=opt.number("--radius", args.radius, lo=0.0, lo_open=True),
+        sigma_p=_sigma("--sigma-p", args.sigma_p),
+        sigma_v=_sigma("--sigma-v", args.sigma_v),
+        n_cal=opt.number("--n-cal", args.n_cal, lo=3, kind=int),
+        engine=engine,
+        chunk_trials=opt.number("--chunk-trials", args.chunk_trials, lo=1, kind=int),
+        scenario=_scenario(args),
+    )
+
+
+CLOSEDLOOP_COLUMNS: list[Column] = [
+    ("rho", lambda r: f"{r['rho']:+.2f}"),
+    ("interface", lambda r: r["interface"]),
+    ("alpha", lambda r: f"{r['alpha']:g}"),
+    ("trials", lambda r: r["trials"]),
+    ("coll/10k", lambda r: fixed(1)(r["collisions_per_10k"])),
+    ("±se", lambda r: fixed(1)(r["collisions_per_10k_se"])),
+    ("swept/10k", lambda r: fixed(1)(r["swept_collisions_per_10k"])),
+    ("stop steps", lambda r: fixed(2)(r["mean_stop_steps"])),
+    ("±se ", lambda r: fixed(2)(r["mean_stop_steps_se"])),
+    ("time [s]", lambda r: fixed(2)(r["mean_completion_time_s"])),
+    ("timeouts", lambda r: r["timeouts"]),
+]
+
+
+def cmd_closedloop(args) -> int:
+    from sim.closedloop import closedloop_document, run_closedloop, trials_table
+
+    _format(args)
+    config = closedloop_config(args)
+    n_record = opt.number("--record-collisions", args.record_collisions, lo=0, kind=int)
+    if n_record and not args.out:
+        raise UsageError("--record-collisions needs --out DIR (recordings go to DIR/recordings/)")
+    rrd = _rrd_path(args)
+    run = _open_run(args, "closedloop", config.as_dict())
+    t0 = time.perf_counter()
+    result = run_closedloop(config, progress=_progress("closedloop", config.trials))
+    elapsed = time.perf_counter() - t0
+    n_runs = config.trials * len(result.conditions)
+    log(f"closedloop: {n_runs} trial-conditions in {elapsed:.2f} s ({config.engine} engine)")
+    document = closedloop_document(config, result)
+    _emit(args, document, CLOSEDLOOP_COLUMNS)
+    if rrd is not None:
+        from viz.batch_recording import record_closedloop
+
+        record_closedloop(rrd, config, document["rows"])
+    if run is not None:
+        run.write_parquet("trials.parquet", trials_table(config, result))
+        run.timing("closedloop", elapsed)
+        extra = ""
+        if n_record:
+            from viz.trial_recording import record_failures
+
+            listed = record_failures(run, config, result, n_record)
+            extra = "\n## Recorded collisions\n\n" + (
+                "\n".join(f"- trial {k}: `{p}`" for k, p in listed) if listed else "none\n"
+            )
+        _write_summaries(run, document["rows"], CLOSEDLOOP_COLUMNS, extra)
+        run.finish()
+    return 0
+
+
+def _progress(stage: str, total: int):
+    state = {"done": 0, "t0": time.perf_counter()}
+
+    def tick(n: int) -> None:
+        state["done"] += n
+        if sys.stderr.isatty():
+            rate = state["done"] / max(time.perf_counter() - state["t0"], 1e-9)
+            print(
+                f"\r{stage}: {state['done']}/{total} trials ({rate:,.0f}/s)",
+                end="",
+                file=sys.stderr,
+            )
+            if state["done"] >= total:
+                print(file=sys.stderr)
+
+    return tick
+
+
+# ----------------------------------------------------------------------------- trial
+
+
+STEP_KEYS = (
+    "step",
+    "t",
+    "robot_x",
+    "obstacle_y",
+    "y_hat",
+    "v_hat",
+    "tau",
+    "pred_mean",
+    "pred_std",
+    "risk",
+    "go",
+)
+
+
+def cmd_trial(args) -> int:
+    from dataclasses import replace
+
+    from sim.closedloop import outcome_dict
+    from sim.trial import replay_trial
+
+    _format(args)
+    rho_values = _rho(args.rho)
+    if len(rho_values) != 1:
+        raise UsageError("--rho: trial takes a single value")
+    trials = opt.number("--trials", args.trials, lo=1, kind=int)
+    index = opt.number("--index", args.index, kind=int)
+    if not 0 <= index < trials:
+        raise UsageError(f"--index: {index} is outside [0, {trials}) (the batch's trials)")
+    interfaces = _interfaces(args.interface, allow_all=True)
+    alpha = opt.number("--alpha", args.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    radius = opt.number("--radius", args.radius, lo=0.0, lo_open=True)
+    seed = _seed(args)
+    sigma_p, sigma_v = _sigma("--sigma-p", args.sigma_p), _sigma("--sigma-v", args.sigma_v)
+    n_cal = opt.number("--n-cal", args.n_cal, lo=3, kind=int)
+    scenario = _scenario(args)
+    rrd = _rrd_path(args)
+    replay = replay_trial(
+        index,
+        rho=rho_values[0],
+        interfaces=list(interfaces),
+        alpha=alpha,
+        seed=seed,
+        radius=radius,
+        sigma_p=sigma_p,
+        sigma_v=sigma_v,
+        n_cal=n_cal,
+        scenario=scenario,
+    )
+    config = {
+        "rho": rho_values[0],
+        "interfaces": list(interfaces),
+        "alpha": alpha,
+        "index": index,
+        "trials": trials,
+        "seed": seed,
+        "radius": radius,
+        "sigma_p": sigma_p,
+        "sigma_v": sigma_v,
+        "n_cal": n_cal,
+        "max_steps": scenario.max_steps,
+    }
+    document = {
+        "config": config,
+        "trial": {
+            "index": index,
+            "obstacle_y0": replay.obstacle_y0,
+            "obstacle_speed": replay.obstacle_speed,
+        },
+        "interfaces": {
+            name: {
+                "outcome": outcome_dict(run.outcome, 0, scenario.dt),
+                "steps": [{k: getattr(s, k) for k in STEP_KEYS} for s in run.steps],
+            }
+            for name, run in replay.runs.items()
+        },
+    }
+    if args.format == "json":
+        sys.stdout.write(to_json(document))
+    else:
+        for name, entry in document["interfaces"].items():
+            rows = entry["steps"]
+            if args.format == "csv":
+                sys.stdout.write(to_csv([{"interface": name, **r} for r in rows]))
+                continue
+            print(f"# trial {index}, interface {name}, rho {rho_values[0]:+g}, alpha {alpha:g}")
+            sys.stdout.write(to_table(rows, TRIAL_COLUMNS))
+            o = entry["outcome"]
+            print(
+                f"outcome: collided={o['collided']} swept_collided={o['swept_collided']} "
+                f"first_collision_step={o['first_collision_step']} stop_steps={o['stop_steps']} "
+                f"completion_time_s={o['completion_time_s']:g} timed_out={o['timed_out']}\n"
+            )
+    if rrd is not None:
+        from viz.trial_recording import record_trial
+
+        record_trial(rrd, replace(replay))
+        log(f"trial: recording written to {rrd}")
+    return 0
+
+
+TRIAL_COLUMNS: list[Column] = [
+    ("step", lambda r: r["step"]),
+    ("t [s]", lambda r: f"{r['t']:.1f}"),
+    ("robot x", lambda r: f"{r['robot_x']:+.2f}"),
+    ("obst y", lambda r: f"{r['obstacle_y']:+.3f}"),
+    ("y_hat", lambda r: f"{r['y_hat']:+.3f}"),
+    ("v_hat", lambda r: f"{r['v_hat']:+.3f}"),
+    ("tau [s]", lambda r: f"{r['tau']:.2f}"),
+    ("pred mean", lambda r: f"{r['pred_mean']:+.3f}"),
+    ("pred std", lambda r: f"{r['pred_std']:.3f}"),
+    ("risk", lambda r: f"{r['risk']:.4f}"),
+    ("decision", lambda r: "go" if r["go"] else "STOP"),
+]
+
+
+# ----------------------------------------------------------------------------- run dirs
+
+
+def _open_run(args, command: str, config: dict):
+    if not getattr(args, "out", None):
+        return None
+    from sim.rundir import RunDirectory
+
+    return RunDirectory(Path(args.out), command=command, config=config, force=args.force)
+
+
+def _write_summaries(run, rows, columns, extra: str = "") -> None:
+    run.write_text("summary.csv", to_csv(rows))
+    table = to_table(rows, columns)
+    run.write_text(
+        "summary.md", f"# composim {run.manifest['command']}\n\n```\n{table}```\n{extra}"
+    )
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="composim", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"composim {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("openloop", help="open-loop calibration of the interfaces (paper Sec. IV-A)")
+    p.add_argument("--rho", default=PAPER_RHO, help="error correlations (default %(default)s)")
+    p.add_argument(
+        "--interface",
+        default=",".join(PAPER_INTERFACES),
+        help="interfaces: " + ", ".join(INTERFACES),
+    )
+    _add_model(p)
+    p.add_argument("--horizon", default="3.0", help="prediction horizon h [s] (default 3.0)")
+    p.add_argument("--samples", default="300000", help="held-out samples (default 300000)")
+    p.add_argument(
+        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
+    )
+    p.add_argument("--levels", default="0.5,0.8,0.9,0.95", help="nominal coverage levels")
+    p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
+    p.add_argument("--rrd", help="write the statistics as a Rerun recording")
+    _add_common(p)
+    p.set_defaults(func=cmd_openloop)
+
+    p = sub.add_parser("calibration", help="finite joint calibration study (paper Sec. IV-C)")
+    p.add_argument("--rho", default="-0.9,0.9", help="error correlations (default %(default)s)")
+    p.add_argument("--n-cal", default="25,50,100,250,500,1000", help="calibration set sizes")
+    p.add_argument("--reps", default="400", help="repetitions (default 400)")
+    p.add_argument("--tolerance", default="0.02", help="coverage tolerance (default 0.02)")
+    p.add_argument("--test-samples", default="10000", help="test samples per repetition")
+    _add_model(p)
+    p.add_argument("--horizon", default="3.0", help="prediction horizon h [s] (default 3.0)")
+    _add_common(p)
+    p.set_defaults(func=cmd_calibration)
+
+    p = sub.add_parser("closedloop", help="closed-loop crossing trials (paper Sec. IV-B)")
+    p.add_argument("--rho", default=PAPER_RHO, help="error correlations (default %(default)s)")
+    p.add_argument(
+        "--interface",
+        default=",".join(PAPER_INTERFACES),
+        help="interfaces: " + ", ".join(INTERFACES),
+    )
+    p.add_argument("--alpha", default="0.05", help="risk thresholds (default 0.05)")
+    p.add_argument("--trials", default="30000", help="matched trials per condition (default 30000)")
+    p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
+    p.add_argument("--engine", default="batch", help="batch | pymunk (default batch)")
+    p.add_argument(
+        "--max-steps", default=str(PAPER_SCENARIO.max_steps), help="steps before a timeout"
+    )
+    p.add_argument(
+        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
+    )
+    p.add_argument("--chunk-trials", default="32768", help="trials per chunk (memory bound)")
+    p.add_argument("--rrd", help="write the batch statistics as a Rerun recording")
+    p.add_argument("--record-collisions", default="0", help="record the first N collided trials")
+    _add_model(p)
+    _add_common(p)
+    p.set_defaults(func=cmd_closedloop)
+
+    p = sub.add_parser("trial", help="replay one trial by its index, step by step")
+    p.add_argument("--rho", default="0.9", help="error correlation (default 0.9)")
+    p.add_argument("--interface", default="all", help="an interface, a list, or all")
+    p.add_argument("--index", default="0", help="trial index in the batch (default 0)")
+    p.add_argument("--trials", default="30000", help="batch size the index belongs to")
+    p.add_argument("--alpha", default="0.05", help="risk threshold (default 0.05)")
+    p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
+    p.add_argument(
+        "--max-steps", default=str(PAPER_SCENARIO.max_steps), help="steps before a timeout"
+    )
+    p.add_argument(
+        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
+    )
+    p.add_argument("--rrd", help="write the trial as a Rerun recording")
+    p.add_argument("--force", action="store_true", help="replace an existing recording")
+    _add_model(p)
+    _add_common(p, out=False)
+    p.set_defaults(func=cmd_trial)
+
+    return parser
+
+
+def _version() -> str:
+    from sim import __version__
+
+    return __version__
+
+
+def _on_sigterm(signum, frame):
+    raise SystemExit(143)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `composim` console script; returns the exit status."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help(sys.stderr)
+            return 2
+        return args.func(args)
+    except UsageError as exc:
+        print(f"composim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("composim: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Rendering result rows as a table for people, JSON or CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable, Sequence
+
+
+def flatten(row: dict, prefix: str = "") -> dict:
+    """Nested dicts become prefixed keys: {"coverage": {"0.95": x}} -> {"coverage_0.95": x}."""
+    out = {}
+    for key, value in row.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}_"))
+        elif isinstance(value, list | tuple):
+            out[name] = " ".join(str(v) for v in value)
+        else:
+            out[name] = value
+    return out
+
+
+def to_json(document: dict) -> str:
+    """Deterministic JSON (insertion order, full float precision); NaN becomes null."""
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {str(k): clean(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(document), indent=2, allow_nan=False) + "\n"
+
+
+def to_csv(rows: Sequence[dict]) -> str:
+    """One CSV line per row, nested values flattened; columns in first-seen order."""
+    flat = [flatten(r) for r in rows]
+    columns: list[str] = []
+    for r in flat:
+        columns.extend(k for k in r if k not in columns)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(flat)
+    return buffer.getvalue()
+
+
+Column = tuple[str, Callable[[dict], object]]
+
+
+def percent(x: float) -> str:
+    return f"{100.0 * x:.2f}%"
+
+
+def fixed(digits: int) -> Callable[[float], str]:
+    return lambda x: f"{x:.{digits}f}"
+
+
+def to_table(rows: Sequence[dict], columns: Sequence[Column]) -> str:
+    """An aligned plain-text table: text columns left-aligned, numbers right-aligned."""
+    cells = [[h for h, _ in columns]]
+    for r in rows:
+        cells.append([str(f(r)) for _, f in columns])
+    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
+
+    def is_text(i):
+        return all(not _numeric(row[i]) for row in cells[1:])
+
+    text_cols = [is_text(i) for i in range(len(columns))]
+    lines = []
+    for n, row in enumerate(cells):
+        parts = [
+            c.ljust(widths[i]) if text_cols[i] else c.rjust(widths[i]) for i, c in enumerate(row)
+        ]
+        lines.append("  ".join(parts).rstrip())
+        if n == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines) + "\n"
+
+
+def _numeric(text: str) -> bool:
+    try:
+        float(text.rstrip("%"))
+    except ValueError:
+        return False
+    return True

@@ -1,0 +1,171 @@
+"""The run directory: resolved config, manifest, summaries, per-trial table, figures.
+
+Every file is written under a temporary name and renamed into place. The manifest says
+`"status": "incomplete"` from the moment the directory exists until the last file is in
+place, so an interrupted run never looks complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from sim.options import UsageError
+
+MANIFEST = "manifest.json"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file in the same directory and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if value is None:
+        return '"none"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def to_toml(config: dict) -> str:
+    """A flat-or-one-level-nested dict as TOML (scalars first, then tables)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in config.items() if not isinstance(v, dict)]
+    for k, v in config.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
+    return "\n".join(lines) + "\n"
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def check_new_output(path: Path, force: bool, what: str = "run directory") -> None:
+    """Refuse to overwrite an existing output unless --force is given."""
+    if path.exists() and not force:
+        raise UsageError(f"{what} '{path}' already exists (use --force to replace it)")
+
+
+class RunDirectory:
+    """A run directory being written; `finish()` marks it complete."""
+
+    def __init__(self, path: Path, *, command: str, config: dict, force: bool = False):
+        from sim import __version__
+
+        self.path = Path(path)
+        check_new_output(self.path, force)
+        if self.path.exists() and not self.path.is_dir():
+            raise UsageError(f"--out '{self.path}' exists and is not a directory")
+        try:
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            self.path.mkdir(parents=True)
+        except OSError as exc:
+            raise UsageError(
+                f"--out '{self.path}': cannot create the directory ({exc.strerror})"
+            ) from None
+        self.files: list[str] = []
+        self.manifest = {
+            "status": "incomplete",
+            "version": __version__,
+            "command": command,
+            "argv": sys.argv[1:],
+            "seed": config.get("seed"),
+            "start_time": _now(),
+            "end_time": None,
+            "timings_s": {},
+            "files": {},
+        }
+        self._write_manifest()
+        self.write_text("config.toml", to_toml(config))
+
+    def _write_manifest(self) -> None:
+        atomic_write_text(self.path / MANIFEST, json.dumps(self.manifest, indent=2) + "\n")
+
+    def file(self, name: str) -> Path:
+        """Path of a file inside the run directory (parents created)."""
+        p = self.path / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def add(self, name: str) -> None:
+        """Register a file written into the directory by other code (e.g. a recording)."""
+        if name not in self.files:
+            self.files.append(name)
+
+    def write_text(self, name: str, text: str) -> Path:
+        p = self.file(name)
+        atomic_write_text(p, text)
+        self.add(name)
+        return p
+
+    def write_bytes(self, name: str, data: bytes) -> Path:
+        p = self.file(name)
+        atomic_write_bytes(p, data)
+        self.add(name)
+        return p
+
+    def write_parquet(self, name: str, table) -> Path:
+        import pyarrow.parquet as pq
+
+        p = self.file(name)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
+        os.close(fd)
+        try:
+            pq.write_table(table, tmp)
+            os.replace(tmp, p)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+        self.add(name)
+        return p
+
+    def timing(self, stage: str, seconds: float) -> None:
+        self.manifest["timings_s"][stage] = round(seconds, 3)
+
+    def finish(self) -> None:
+        """Hash every file and mark the run complete."""
+        self.manifest["files"] = {n: sha256(self.path / n) for n in self.files}
+        self.manifest["end_time"] = _now()
+        self.manifest["status"] = "complete"
+        self._write_manifest()
