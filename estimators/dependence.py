@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtri
 
 
 @dataclass(frozen=True)
@@ -63,3 +64,65 @@ class GaussianErrorLaw:
         """Draw `size` error pairs (e_p, e_v) from `rng`."""
         z = rng.standard_normal((2, size))
         return self.from_standard_normals(z[0], z[1])
+
+    @property
+    def description(self) -> str:
+        return "gaussian marginals, gaussian copula"
+
+    @property
+    def is_gaussian(self) -> bool:
+        return True
+
+    def marginal_half_width(self, level: float) -> tuple[float, float]:
+        """Half-widths of each module's own central interval at `level` [m, m/s]."""
+        z = float(ndtri(0.5 * (1.0 + level)))
+        return z * self.sigma_p, z * self.sigma_v
+
+
+def make_error_law(
+    sigma_p: float,
+    sigma_v: float,
+    rho: float,
+    marginals: str = "gaussian",
+    dependence: str = "gaussian",
+):
+    """The joint error law for marginal and copula names as the command line writes them.
+
+    Gaussian marginals with the Gaussian copula give the paper's `GaussianErrorLaw`;
+    anything else a `CopulaErrorLaw` whose copula parameter is solved for the Pearson rho.
+
+    Raises:
+        ValueError: an unknown name, a bad parameter, or a rho the copula cannot reach.
+    """
+    from estimators.copulas import CopulaErrorLaw, parse_copula, parse_marginal
+
+    marginal, copula = parse_marginal(marginals), parse_copula(dependence)
+    if marginal.kind == "gaussian" and copula.kind == "gaussian":
+        return GaussianErrorLaw(sigma_p, sigma_v, rho)
+    return CopulaErrorLaw(sigma_p, sigma_v, rho, marginal, copula)
+
+
+@dataclass(frozen=True)
+class TemporalDependence:
+    """Errors correlated in time: each driving normal follows a stationary AR(1).
+
+    x_0 = z_0 and x_k = phi x_{k-1} + sqrt(1 - phi^2) z_k for each of the two normals, so
+    each x_k is standard normal (marginals unchanged) and the two stay independent of each
+    other at every step (the within-step law, applied to (x1, x2), is unchanged). phi = 0
+    returns the fresh normals themselves: the paper's protocol, bit for bit.
+
+    Attributes:
+        phi: Lag-1 autocorrelation of the driving normals, in [0, 1).
+    """
+
+    phi: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.phi < 1.0:
+            raise ValueError(f"temporal phi must lie in [0, 1), got {self.phi}")
+
+    def advance(self, previous, z):
+        """Driving normals of this step from the previous ones (None at step 0) and fresh z."""
+        if previous is None or self.phi == 0.0:
+            return z
+        return self.phi * previous + np.sqrt(1.0 - self.phi * self.phi) * z

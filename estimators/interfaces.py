@@ -44,10 +44,96 @@ class GaussianPrediction:
         half = ndtri(0.5 * (1.0 + level)) * self.std
         return self.mean - half, self.mean + half
 
+    def half_width(self, level: float) -> np.ndarray:
+        """Half-width of the central interval holding probability `level` [m]."""
+        return ndtri(0.5 * (1.0 + level)) * self.std
+
     def probability_within(self, radius: float) -> np.ndarray:
         """P(|Y| <= radius) under this law: the conflict risk for a zone at 0."""
         s = self.std
         return ndtr((radius - self.mean) / s) - ndtr((-radius - self.mean) / s)
+
+    def nll(self, truth: np.ndarray) -> np.ndarray:
+        """Negative log density of the truth under this law, per sample [nats]."""
+        e = np.asarray(truth) - self.mean
+        return 0.5 * (LOG_2PI + np.log(self.variance) + e * e / self.variance)
+
+
+@dataclass(frozen=True)
+class EmpiricalPrediction:
+    """A predictive law Y = mean - E, E drawn from an empirical law of composed errors.
+
+    Attributes:
+        mean: Predicted means [m], shape (n,) or scalar.
+        errors: Sorted composed calibration errors e_h = e_p + h e_v [m]: shape (m,) when
+            every mean shares one horizon, or a callable horizon -> sorted errors.
+        horizon: Horizon of each mean [s] (used with a callable `errors`).
+    """
+
+    mean: np.ndarray
+    errors: object
+    horizon: np.ndarray | float = 0.0
+
+    def _groups(self):
+        """(mask, sorted errors) per distinct horizon (one group when errors is an array)."""
+        mean = np.asarray(self.mean, dtype=float)
+        if not callable(self.errors):
+            yield np.ones(mean.shape, dtype=bool), self.errors
+            return
+        h = np.broadcast_to(np.asarray(self.horizon, dtype=float), mean.shape)
+        for value in np.unique(h):
+            yield h == value, self.errors(float(value))
+
+    @property
+    def variance(self) -> np.ndarray:
+        out = np.empty(np.shape(self.mean))
+        for mask, e in self._groups():
+            out[mask] = np.var(e)
+        return out
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.variance)
+
+    def half_width(self, level: float) -> np.ndarray:
+        """Split-conformal half-width: the ceil((m + 1) level)-th smallest |e| (inf if > m).
+
+        Under exchangeability, the interval mean +- half_width covers with probability
+        in [level, level + 1 / (m + 1)).
+        """
+        out = np.empty(np.shape(self.mean))
+        for mask, e in self._groups():
+            out[mask] = conformal_quantile(np.abs(e), level)
+        return out
+
+    def central_interval(self, level: float):
+        half = self.half_width(level)
+        return self.mean - half, self.mean + half
+
+    def probability_within(self, radius: float) -> np.ndarray:
+        """P(|Y| <= radius) = fraction of errors e with mean - radius <= e <= mean + radius."""
+        mean = np.asarray(self.mean, dtype=float)
+        out = np.empty(mean.shape)
+        for mask, e in self._groups():
+            m = mean[mask]
+            inside = np.searchsorted(e, m + radius, "right") - np.searchsorted(
+                e, m - radius, "left"
+            )
+            out[mask] = inside / e.size
+        return out
+
+    def nll(self, truth):
+        """An empirical law has no density: the NLL is undefined (NaN)."""
+        return np.full(np.shape(truth), np.nan)
+
+
+def conformal_quantile(scores: np.ndarray, level: float) -> float:
+    """The ceil((m + 1) level)-th smallest of m scores, or inf when that exceeds m."""
+    m = scores.size
+    k = int(np.ceil((m + 1) * level))
+    if k > m:
+        return float("inf")
+    return float(np.partition(scores, k - 1)[k - 1])
 
 
 @dataclass(frozen=True)
@@ -225,6 +311,55 @@ class Budget(Interface):
         sp, sv = self.reports.sigma_p, self.reports.sigma_v
         sign = np.sign(horizon) if horizon != 0 else 1.0
         return _cov(sp, sv, sign * self.bound * sp * sv)
+
+
+@register
+class Conformal(Interface):
+    """System-level calibration: the empirical law of e_p + h e_v over n_cal calibration pairs.
+
+    Distribution-free: its central interval is the split-conformal interval of the composed
+    error, with coverage in [c, c + 1 / (n_cal + 1)) for exchangeable errors of any law, and
+    its conflict risk is the fraction of calibration errors that put the obstacle in the zone.
+    """
+
+    kind = "conformal"
+    needs = frozenset({"calibration_errors"})
+
+    def __init__(self, reports: MarginalReport, calibration_errors: np.ndarray) -> None:
+        super().__init__(reports)
+        errors = np.asarray(calibration_errors, dtype=float)
+        if errors.ndim != 2 or errors.shape[1] != 2 or errors.shape[0] < 3:
+            raise ValueError("conformal needs an (n_cal, 2) calibration set with n_cal >= 3")
+        self.calibration_errors = errors
+        self._sorted: dict[float, np.ndarray] = {}
+
+    def composed_errors(self, horizon: float) -> np.ndarray:
+        """Sorted composed calibration errors e_p + h e_v at horizon h [m] (cached per h)."""
+        h = float(horizon)
+        cached = self._sorted.get(h)
+        if cached is None:
+            e = self.calibration_errors
+            cached = np.sort(e[:, 0] + h * e[:, 1])
+            self._sorted[h] = cached
+        return cached
+
+    def composed_variance(self, horizon):
+        h = np.asarray(horizon, dtype=float)
+        return (
+            np.vectorize(lambda x: np.var(self.composed_errors(x)))(h)
+            if h.ndim
+            else np.var(self.composed_errors(float(h)))
+        )
+
+    def assumed_covariance(self, horizon):
+        return np.cov(self.calibration_errors, rowvar=False, ddof=0)
+
+    def predict(self, p_hat, v_hat, horizon) -> EmpiricalPrediction:
+        h = np.asarray(horizon, dtype=float)
+        mean = p_hat + h * v_hat
+        if h.ndim == 0:
+            return EmpiricalPrediction(mean=mean, errors=self.composed_errors(float(h)))
+        return EmpiricalPrediction(mean=mean, errors=self.composed_errors, horizon=h)
 
 
 PAPER_INTERFACES: tuple[str, ...] = ("independence", "empirical", "oracle", "robust")

@@ -10,7 +10,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from estimators import GaussianErrorLaw, Interface
+from estimators import Interface
+from estimators.dependence import TemporalDependence, make_error_law
 from planners import CrossingController
 from sim.collision import may_overlap_in_step, swept_overlap
 from sim.composition import Condition, deploy_interface
@@ -23,10 +24,11 @@ DEFAULT_CHUNK_TRIALS = 32 * TRIAL_BLOCK  # trials per chunk [trials]
 
 def run_chunk(
     draws: TrialDraws,
-    law: GaussianErrorLaw,
+    law,
     interface: Interface,
     controller: CrossingController,
     scenario: CrossingScenario,
+    temporal: TemporalDependence = TemporalDependence(),
 ) -> TrialOutcomes:
     """Run every trial of `draws` to its end under one condition."""
     n = draws.n_trials
@@ -45,12 +47,13 @@ def run_chunk(
     step_length = scenario.step_length
     w = scenario.collision_half_width
     stops = np.zeros(n, dtype=np.int32)
+    latent = None  # driving normals of the previous step, for errors correlated in time
     for k in range(scenario.max_steps):
         if idx.size == 0:
             break
         z = draws.normals(k)
-        z1, z2 = (z[0], z[1]) if idx.size == n else (z[0, idx], z[1, idx])
-        e_p, e_v = law.from_standard_normals(z1, z2)
+        latent = temporal.advance(latent, z if idx.size == n else z[:, idx])
+        e_p, e_v = law.from_standard_normals(latent[0], latent[1])
         _, _, _, go = controller.plan(interface, x, y + e_p, v[idx] + e_v)
         x_new = np.where(go, x + step_length, x)
         y_new = y + dy[idx]
@@ -73,10 +76,25 @@ def run_chunk(
             stop_steps[finished] = stops[done]
             keep = ~done
             idx, x, y, stops = idx[keep], x_new[keep], y_new[keep], stops[keep]
+            latent = latent[:, keep]
         else:
             x, y = x_new, y_new
     stop_steps[idx] = stops  # the trials that timed out
     return TrialOutcomes(collided, swept, first, stop_steps, steps, timed_out)
+
+
+def deploy_conditions(
+    conditions, seed, sigma_p, sigma_v, radius, n_cal, scenario, marginals, dependence
+):
+    """(error law, deployed interface, controller) for each condition."""
+    deployed = []
+    for c in conditions:
+        law = make_error_law(sigma_p, sigma_v, c.rho, marginals, dependence)
+        controller = CrossingController(
+            alpha=c.alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
+        )
+        deployed.append((law, deploy_interface(c.interface, law, seed, n_cal), controller))
+    return deployed
 
 
 def run_batch(
@@ -92,6 +110,9 @@ def run_batch(
     chunk_trials: int = DEFAULT_CHUNK_TRIALS,
     first_trial: int = 0,
     on_chunk: Callable[[int], None] | None = None,
+    marginals: str = "gaussian",
+    dependence: str = "gaussian",
+    temporal_phi: float = 0.0,
 ) -> list[TrialOutcomes]:
     """Run trials [first_trial, first_trial + trials) under every condition.
 
@@ -100,19 +121,16 @@ def run_batch(
     """
     if chunk_trials < 1:
         raise ValueError("chunk_trials must be at least 1")
-    deployed = []
-    for c in conditions:
-        law = GaussianErrorLaw(sigma_p, sigma_v, c.rho)
-        controller = CrossingController(
-            alpha=c.alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
-        )
-        deployed.append((law, deploy_interface(c.interface, law, seed, n_cal), controller))
+    deployed = deploy_conditions(
+        conditions, seed, sigma_p, sigma_v, radius, n_cal, scenario, marginals, dependence
+    )
+    temporal = TemporalDependence(temporal_phi)
     parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
     stop = first_trial + trials
     for start in range(first_trial, stop, chunk_trials):
         draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
         for i, (law, interface, controller) in enumerate(deployed):
-            parts[i].append(run_chunk(draws, law, interface, controller, scenario))
+            parts[i].append(run_chunk(draws, law, interface, controller, scenario, temporal))
         if on_chunk is not None:
             on_chunk(draws.n_trials)
     return [TrialOutcomes.concatenate(p) for p in parts]
@@ -130,17 +148,17 @@ def run_world_batch(
     scenario: CrossingScenario,
     first_trial: int = 0,
     on_chunk: Callable[[int], None] | None = None,
+    marginals: str = "gaussian",
+    dependence: str = "gaussian",
+    temporal_phi: float = 0.0,
 ) -> list[TrialOutcomes]:
     """The same batch as `run_batch`, one trial at a time in the pymunk world (reference)."""
     from sim.world import run_trial  # pymunk is only needed by this engine
 
-    deployed = []
-    for c in conditions:
-        law = GaussianErrorLaw(sigma_p, sigma_v, c.rho)
-        controller = CrossingController(
-            alpha=c.alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
-        )
-        deployed.append((law, deploy_interface(c.interface, law, seed, n_cal), controller))
+    deployed = deploy_conditions(
+        conditions, seed, sigma_p, sigma_v, radius, n_cal, scenario, marginals, dependence
+    )
+    temporal = TemporalDependence(temporal_phi)
     parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
     stop = first_trial + trials
     for start in range(first_trial, stop, TRIAL_BLOCK):
@@ -160,6 +178,7 @@ def run_world_batch(
                     interface,
                     controller,
                     scenario,
+                    temporal,
                 )
                 parts[i].append(run.outcome)
         if on_chunk is not None:

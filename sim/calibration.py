@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators import GaussianErrorLaw
+from estimators.dependence import make_error_law
 from estimators.interfaces import sample_covariance
 from sim import metrics
 from sim.randomness import Stream, generator
@@ -35,6 +35,8 @@ class CalibrationStudyConfig:
     horizon: float = 3.0  # [s]
     test_samples: int = 10_000  # test samples per repetition
     seed: int = 20260719
+    marginals: str = "gaussian"  # marginal law of each module's error
+    dependence: str = "gaussian"  # copula coupling the two errors
 
 
 def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
@@ -51,7 +53,9 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
     q = [float(x) for x in QUANTILES]
     rows = []
     for rho in config.rho:
-        law = GaussianErrorLaw(config.sigma_p, config.sigma_v, rho)
+        law = make_error_law(
+            config.sigma_p, config.sigma_v, rho, config.marginals, config.dependence
+        )
         true_std = float(np.sqrt(max(float(law.composed_variance(h)), 0.0)))
         e_p, e_v = law.from_standard_normals(cal_z[..., 0], cal_z[..., 1])
         calibration = np.stack([e_p, e_v], axis=-1)  # (reps, n_max, 2)

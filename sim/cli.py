@@ -47,9 +47,46 @@ def _add_common(p: argparse.ArgumentParser, *, out: bool = True) -> None:
         p.add_argument("--force", action="store_true", help="replace an existing output")
 
 
-def _add_model(p: argparse.ArgumentParser) -> None:
+def _add_model(p: argparse.ArgumentParser, temporal: bool = False) -> None:
     p.add_argument("--sigma-p", default="0.30", help="position error std [m] (default 0.30)")
     p.add_argument("--sigma-v", default="0.20", help="velocity error std [m/s] (default 0.20)")
+    p.add_argument(
+        "--marginals", default="gaussian", help="error marginals: gaussian|laplace|t:DF|uniform"
+    )
+    p.add_argument(
+        "--dependence",
+        default="gaussian",
+        help="copula: gaussian|t:DF|clayton|gumbel|frank (its parameter is solved for --rho)",
+    )
+    if temporal:
+        p.add_argument(
+            "--temporal-phi", default="0", help="AR(1) coefficient of the errors in [0, 1)"
+        )
+
+
+def _error_model(args, rho_values, sigma_p, sigma_v) -> tuple[str, str]:
+    """Check --marginals/--dependence and that the copula reaches every rho."""
+    from estimators.copulas import parse_copula, parse_marginal
+    from estimators.dependence import make_error_law
+
+    for option, text, parse in (
+        ("--marginals", args.marginals, parse_marginal),
+        ("--dependence", args.dependence, parse_copula),
+    ):
+        try:
+            parse(text)
+        except ValueError as exc:
+            raise UsageError(f"{option}: {exc}") from None
+    for rho in rho_values:
+        try:
+            make_error_law(sigma_p, sigma_v, rho, args.marginals, args.dependence)
+        except ValueError as exc:
+            raise UsageError(f"--rho: {exc}") from None
+    return args.marginals.strip(), args.dependence.strip()
+
+
+def _temporal_phi(args) -> float:
+    return opt.number("--temporal-phi", args.temporal_phi, lo=0.0, hi=1.0, hi_open=True)
 
 
 def _format(args) -> str:
@@ -107,12 +144,17 @@ def openloop_config(args):
     _, level_texts = opt.number_list(
         "--levels", args.levels, lo=0.0, hi=1.0, lo_open=True, hi_open=True
     )
+    rho = _rho(args.rho)
+    sigma_p, sigma_v = _sigma("--sigma-p", args.sigma_p), _sigma("--sigma-v", args.sigma_v)
+    marginals, dependence = _error_model(args, rho, sigma_p, sigma_v)
     return OpenLoopConfig(
-        rho=_rho(args.rho),
+        rho=rho,
         interfaces=_interfaces(args.interface),
-        sigma_p=_sigma("--sigma-p", args.sigma_p),
-        sigma_v=_sigma("--sigma-v", args.sigma_v),
-        horizon=opt.number("--horizon", args.horizon),
+        sigma_p=sigma_p,
+        sigma_v=sigma_v,
+        marginals=marginals,
+        dependence=dependence,
+        horizon=opt.number_list("--horizon", args.horizon)[0],
         samples=opt.number("--samples", args.samples, lo=1, kind=int),
         n_cal=opt.number("--n-cal", args.n_cal, lo=3, kind=int),
         levels=level_texts,
@@ -122,8 +164,10 @@ def openloop_config(args):
 
 
 def openloop_columns(config) -> list[Column]:
-    cols: list[Column] = [
-        ("rho", lambda r: f"{r['rho']:+.2f}"),
+    cols: list[Column] = [("rho", lambda r: f"{r['rho']:+.2f}")]
+    if len(config.horizon) > 1:
+        cols.append(("h [s]", lambda r: f"{r['horizon']:g}"))
+    cols += [
         ("interface", lambda r: r["interface"]),
         ("pos cov95", lambda r: percent(r["component_coverage"]["position"])),
         ("vel cov95", lambda r: percent(r["component_coverage"]["velocity"])),
@@ -133,15 +177,22 @@ def openloop_columns(config) -> list[Column]:
     cols.append(
         (
             f"analytic@{config.levels[-1]}",
-            lambda r: percent(r["analytic_coverage"][config.levels[-1]]),
+            lambda r: _maybe(percent, r["analytic_coverage"][config.levels[-1]]),
         )
     )
     cols += [
-        ("NLL", lambda r: fixed(3)(r["nll"])),
+        ("NLL", lambda r: _maybe(fixed(3), r["nll"])),
         ("Brier", lambda r: fixed(3)(r["brier"])),
         ("ECE", lambda r: fixed(3)(r["ece"])),
     ]
     return cols
+
+
+def _maybe(render, value) -> str:
+    """Render a value that may be undefined (None or NaN) as 'n/a'."""
+    if value is None or value != value:
+        return "n/a"
+    return render(value)
 
 
 def cmd_openloop(args) -> int:
@@ -175,8 +226,14 @@ def cmd_openloop(args) -> int:
 def calibration_config(args):
     from sim.calibration import CalibrationStudyConfig
 
+    rho = _rho(args.rho)
+    marginals, dependence = _error_model(
+        args, rho, _sigma("--sigma-p", args.sigma_p), _sigma("--sigma-v", args.sigma_v)
+    )
     return CalibrationStudyConfig(
-        rho=_rho(args.rho),
+        rho=rho,
+        marginals=marginals,
+        dependence=dependence,
         n_cal=opt.number_list("--n-cal", args.n_cal, lo=3, kind=int)[0],
         reps=opt.number("--reps", args.reps, lo=1, kind=int),
         tolerance=opt.number("--tolerance", args.tolerance, lo=0.0, hi=1.0, lo_open=True),
@@ -237,8 +294,15 @@ def closedloop_config(args):
     engine = args.engine
     if engine not in ("batch", "pymunk"):
         raise UsageError(f"--engine: '{engine}' is not one of batch, pymunk")
+    rho = _rho(args.rho)
+    marginals, dependence = _error_model(
+        args, rho, _sigma("--sigma-p", args.sigma_p), _sigma("--sigma-v", args.sigma_v)
+    )
     return ClosedLoopConfig(
-        rho=_rho(args.rho),
+        rho=rho,
+        marginals=marginals,
+        dependence=dependence,
+        temporal_phi=_temporal_phi(args),
         interfaces=_interfaces(args.interface),
         alpha=opt.number_list("--alpha", args.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)[0],
         trials=opt.number("--trials", args.trials, lo=1, kind=int),
@@ -363,6 +427,8 @@ def cmd_trial(args) -> int:
     n_cal = opt.number("--n-cal", args.n_cal, lo=3, kind=int)
     scenario = _scenario(args)
     rrd = _rrd_path(args)
+    marginals, dependence = _error_model(args, rho_values, sigma_p, sigma_v)
+    temporal_phi = _temporal_phi(args)
     replay = replay_trial(
         index,
         rho=rho_values[0],
@@ -374,6 +440,9 @@ def cmd_trial(args) -> int:
         sigma_v=sigma_v,
         n_cal=n_cal,
         scenario=scenario,
+        marginals=marginals,
+        dependence=dependence,
+        temporal_phi=temporal_phi,
     )
     config = {
         "rho": rho_values[0],
@@ -387,6 +456,9 @@ def cmd_trial(args) -> int:
         "sigma_v": sigma_v,
         "n_cal": n_cal,
         "max_steps": scenario.max_steps,
+        "marginals": marginals,
+        "dependence": dependence,
+        "temporal_phi": temporal_phi,
     }
     document = {
         "config": config,
@@ -477,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="interfaces: " + ", ".join(INTERFACES),
     )
     _add_model(p)
-    p.add_argument("--horizon", default="3.0", help="prediction horizon h [s] (default 3.0)")
+    p.add_argument("--horizon", default="3.0", help="prediction horizons h [s] (default 3.0)")
     p.add_argument("--samples", default="300000", help="held-out samples (default 300000)")
     p.add_argument(
         "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
@@ -519,7 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-trials", default="32768", help="trials per chunk (memory bound)")
     p.add_argument("--rrd", help="write the batch statistics as a Rerun recording")
     p.add_argument("--record-collisions", default="0", help="record the first N collided trials")
-    _add_model(p)
+    _add_model(p, temporal=True)
     _add_common(p)
     p.set_defaults(func=cmd_closedloop)
 
@@ -538,7 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--rrd", help="write the trial as a Rerun recording")
     p.add_argument("--force", action="store_true", help="replace an existing recording")
-    _add_model(p)
+    _add_model(p, temporal=True)
     _add_common(p, out=False)
     p.set_defaults(func=cmd_trial)
 

@@ -10,6 +10,8 @@ import numpy as np
 from sim.batch import DEFAULT_CHUNK_TRIALS, run_batch, run_world_batch
 from sim.composition import Condition
 from sim.outcomes import TrialOutcomes, aggregate
+from sim.paired import mcnemar_exact, paired_bootstrap_ci
+from sim.randomness import Stream, generator
 from sim.scenario import PAPER_SCENARIO, CrossingScenario
 
 
@@ -29,6 +31,9 @@ class ClosedLoopConfig:
     engine: str = "batch"  # batch | pymunk
     chunk_trials: int = DEFAULT_CHUNK_TRIALS  # trials per chunk (memory, not results)
     scenario: CrossingScenario = field(default=PAPER_SCENARIO)
+    marginals: str = "gaussian"  # marginal law of each module's error
+    dependence: str = "gaussian"  # copula coupling the two errors
+    temporal_phi: float = 0.0  # AR(1) coefficient of the errors across steps
 
     def conditions(self) -> list[Condition]:
         """rho-major, then interface, then alpha."""
@@ -64,6 +69,9 @@ def run_closedloop(
         n_cal=config.n_cal,
         scenario=config.scenario,
         on_chunk=progress,
+        marginals=config.marginals,
+        dependence=config.dependence,
+        temporal_phi=config.temporal_phi,
     )
     if config.engine == "pymunk":
         outcomes = run_world_batch(conditions, config.trials, **kwargs)
@@ -88,7 +96,39 @@ def closedloop_document(config: ClosedLoopConfig, result: ClosedLoopResult) -> d
         condition_row(c, o, config.scenario.dt)
         for c, o in zip(result.conditions, result.outcomes, strict=True)
     ]
-    return {"config": config.as_dict(), "rows": rows}
+    return {"config": config.as_dict(), "rows": rows, "comparisons": comparisons(config, result)}
+
+
+def comparisons(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict]:
+    """Paired tests between every two interfaces of each (rho, alpha), on matched trials."""
+    by_condition = dict(zip(result.conditions, result.outcomes, strict=True))
+    out = []
+    for i_rho, rho in enumerate(config.rho):
+        for i_alpha, alpha in enumerate(config.alpha):
+            names = config.interfaces
+            for ia, a in enumerate(names):
+                for ib in range(ia + 1, len(names)):
+                    b = names[ib]
+                    oa = by_condition[Condition(rho, a, alpha)]
+                    ob = by_condition[Condition(rho, b, alpha)]
+                    only_a = int(np.count_nonzero(oa.collided & ~ob.collided))
+                    only_b = int(np.count_nonzero(ob.collided & ~oa.collided))
+                    diff = oa.stop_steps.astype(np.int64) - ob.stop_steps
+                    rng = generator(config.seed, Stream.BOOTSTRAP, i_rho, i_alpha, ia, ib)
+                    out.append(
+                        {
+                            "rho": rho,
+                            "alpha": alpha,
+                            "interface_a": a,
+                            "interface_b": b,
+                            "only_a_collided": only_a,
+                            "only_b_collided": only_b,
+                            "mcnemar_p": mcnemar_exact(only_a, only_b),
+                            "stop_steps_diff": float(np.mean(diff)),
+                            "stop_steps_diff_ci": list(paired_bootstrap_ci(diff, rng)),
+                        }
+                    )
+    return out
 
 
 def outcome_dict(outcomes: TrialOutcomes, i: int, dt: float) -> dict:

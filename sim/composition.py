@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators import Evidence, GaussianErrorLaw, Interface, MarginalReport, make_interface
+from estimators import Evidence, Interface, MarginalReport, make_interface
 from sim.randomness import calibration_normals
 
 
@@ -19,18 +19,19 @@ class Condition:
     alpha: float
 
 
-def calibration_errors(law: GaussianErrorLaw, seed: int, n_cal: int) -> np.ndarray:
+def calibration_errors(law, seed: int, n_cal: int) -> np.ndarray:
     """The (n_cal, 2) calibration errors (e_p, e_v) for `law`, from the calibration stream."""
     z = calibration_normals(seed, n_cal)
     e_p, e_v = law.from_standard_normals(z[:, 0], z[:, 1])
     return np.column_stack([e_p, e_v])
 
 
-def deploy_interface(name: str, law: GaussianErrorLaw, seed: int, n_cal: int) -> Interface:
+def deploy_interface(name: str, law, seed: int, n_cal: int) -> Interface:
     """Build interface `name` as deployed under the error law `law`.
 
-    The oracle is told the true rho; the empirical interface is fitted on n_cal
-    calibration errors of this law drawn from their own stream.
+    The oracle is told the true rho; the empirical and conformal interfaces are fitted on
+    n_cal calibration errors of this law (any error law with `from_standard_normals`)
+    drawn from their own stream.
     """
     reports = MarginalReport(law.sigma_p, law.sigma_v)
     evidence = Evidence(rho=law.rho, calibration_errors=calibration_errors(law, seed, n_cal))

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from estimators import GaussianErrorLaw, Interface
+from estimators import Interface
+from estimators.dependence import TemporalDependence, make_error_law
 from planners import CrossingController
 from sim.composition import deploy_interface
 from sim.randomness import TrialDraws
@@ -31,7 +32,7 @@ class TrialReplay:
 
     index: int
     seed: int
-    law: GaussianErrorLaw
+    law: object
     alpha: float
     radius: float
     scenario: CrossingScenario
@@ -53,10 +54,14 @@ def replay_trial(
     sigma_v: float,
     n_cal: int,
     scenario: CrossingScenario,
+    marginals: str = "gaussian",
+    dependence: str = "gaussian",
+    temporal_phi: float = 0.0,
 ) -> TrialReplay:
     """Run trial `index` of a batch in the pymunk world under each interface."""
     draws = TrialDraws(seed, index, index + 1, scenario)
-    law = GaussianErrorLaw(sigma_p, sigma_v, rho)
+    law = make_error_law(sigma_p, sigma_v, rho, marginals, dependence)
+    temporal = TemporalDependence(temporal_phi)
     controller = CrossingController(
         alpha=alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
     )
@@ -79,6 +84,13 @@ def replay_trial(
         interface = deploy_interface(name, law, seed, n_cal)
         replay.interfaces[interface.name] = interface
         replay.runs[interface.name] = run_trial(
-            replay.obstacle_y0, replay.obstacle_speed, normals, law, interface, controller, scenario
+            replay.obstacle_y0,
+            replay.obstacle_speed,
+            normals,
+            law,
+            interface,
+            controller,
+            scenario,
+            temporal,
         )
     return replay

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymunk
 
-from estimators import GaussianErrorLaw, Interface
+from estimators import Interface
+from estimators.dependence import TemporalDependence
 from planners import CrossingController
 from sim.collision import may_overlap_in_step, swept_overlap
 from sim.outcomes import NO_COLLISION, TrialOutcomes
@@ -101,10 +102,11 @@ def run_trial(
     obstacle_y0: float,
     obstacle_speed: float,
     normals,
-    law: GaussianErrorLaw,
+    law,
     interface: Interface,
     controller: CrossingController,
     scenario: CrossingScenario,
+    temporal: TemporalDependence = TemporalDependence(),
 ) -> TrialRun:
     """Run one trial in the pymunk world and record every step.
 
@@ -116,16 +118,18 @@ def run_trial(
         interface: The uncertainty interface the planner consumes.
         controller: The go/stop planner.
         scenario: Geometry and limits.
+        temporal: Dependence of the errors across steps.
     """
     world = CrossingWorld(scenario, obstacle_y0, obstacle_speed)
     run = TrialRun(interface=interface.name)
     first, collided, swept, stops = NO_COLLISION, False, False, 0
     steps, timed_out = scenario.max_steps, True
     w = scenario.collision_half_width
+    latent = None
     for k in range(scenario.max_steps):
         x, y = world.robot.position.x, world.obstacle.position.y
-        z1, z2 = normals(k)
-        e_p, e_v = law.from_standard_normals(z1, z2)
+        latent = temporal.advance(latent, np.array(normals(k)))
+        e_p, e_v = law.from_standard_normals(latent[0], latent[1])
         y_hat, v_hat = y + e_p, obstacle_speed + e_v
         tau, prediction, risk, go = controller.plan(
             interface, np.array([x]), np.array([y_hat]), np.array([v_hat])
