@@ -126,3 +126,6 @@ class TemporalDependence:
         if previous is None or self.phi == 0.0:
             return z
         return self.phi * previous + np.sqrt(1.0 - self.phi * self.phi) * z
+
+
+INDEPENDENT_IN_TIME = TemporalDependence(0.0)  # the paper's protocol: fresh errors each step

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from estimators import Interface
-from estimators.dependence import TemporalDependence, make_error_law
+from estimators.dependence import INDEPENDENT_IN_TIME, TemporalDependence, make_error_law
 from planners import CrossingController
 from sim.collision import may_overlap_in_step, swept_overlap
 from sim.composition import Condition, deploy_interface
@@ -28,7 +28,7 @@ def run_chunk(
     interface: Interface,
     controller: CrossingController,
     scenario: CrossingScenario,
-    temporal: TemporalDependence = TemporalDependence(),
+    temporal: TemporalDependence = INDEPENDENT_IN_TIME,
 ) -> TrialOutcomes:
     """Run every trial of `draws` to its end under one condition."""
     n = draws.n_trials

@@ -15,7 +15,7 @@ import numpy as np
 import pymunk
 
 from estimators import Interface
-from estimators.dependence import TemporalDependence
+from estimators.dependence import INDEPENDENT_IN_TIME, TemporalDependence
 from planners import CrossingController
 from sim.collision import may_overlap_in_step, swept_overlap
 from sim.outcomes import NO_COLLISION, TrialOutcomes
@@ -106,7 +106,7 @@ def run_trial(
     interface: Interface,
     controller: CrossingController,
     scenario: CrossingScenario,
-    temporal: TemporalDependence = TemporalDependence(),
+    temporal: TemporalDependence = INDEPENDENT_IN_TIME,
 ) -> TrialRun:
     """Run one trial in the pymunk world and record every step.
 
