@@ -58,35 +58,78 @@ FIELDS = (
 )
 
 
-def mean_and_se(values: np.ndarray) -> tuple[float, float]:
-    """Sample mean and its Monte Carlo standard error (std / sqrt(n), ddof = 1)."""
-    x = np.asarray(values, dtype=float)
-    n = x.size
+@dataclass(frozen=True)
+class ConditionTotals:
+    """Integer sufficient statistics of a set of trials under one condition.
+
+    Totals of disjoint sets of trials add exactly (integers), so statistics computed
+    from them do not depend on how the trials were split into chunks or tasks.
+    """
+
+    trials: int = 0
+    collisions: int = 0
+    swept_collisions: int = 0
+    timeouts: int = 0
+    stop_steps_sum: int = 0
+    stop_steps_sq_sum: int = 0
+    steps_sum: int = 0
+    steps_sq_sum: int = 0
+
+    @classmethod
+    def of(cls, outcomes: TrialOutcomes) -> ConditionTotals:
+        stops = outcomes.stop_steps.astype(np.int64)
+        steps = outcomes.steps.astype(np.int64)
+        return cls(
+            trials=len(outcomes),
+            collisions=int(np.count_nonzero(outcomes.collided)),
+            swept_collisions=int(np.count_nonzero(outcomes.swept_collided)),
+            timeouts=int(np.count_nonzero(outcomes.timed_out)),
+            stop_steps_sum=int(stops.sum()),
+            stop_steps_sq_sum=int((stops * stops).sum()),
+            steps_sum=int(steps.sum()),
+            steps_sq_sum=int((steps * steps).sum()),
+        )
+
+    def __add__(self, other: ConditionTotals) -> ConditionTotals:
+        return ConditionTotals(
+            *(getattr(self, f) + getattr(other, f) for f in self.__dataclass_fields__)
+        )
+
+    def statistics(self, dt: float) -> dict[str, float | int]:
+        """Per-condition statistics with Monte Carlo standard errors.
+
+        Rates per 10,000 trials use the binomial standard error sqrt(p (1 - p) / n); means
+        use the sample standard deviation (ddof = 1) over sqrt(n).
+        """
+        n = self.trials
+        out: dict[str, float | int] = {"trials": n}
+        for key in ("collisions", "swept_collisions"):
+            count = getattr(self, key)
+            p = count / n if n else float("nan")
+            out[key] = count
+            out[f"{key}_per_10k"] = 1e4 * p
+            out[f"{key}_per_10k_se"] = 1e4 * float(np.sqrt(p * (1.0 - p) / n)) if n else p
+        stop_mean, stop_se = _mean_and_se(n, self.stop_steps_sum, self.stop_steps_sq_sum)
+        step_mean, step_se = _mean_and_se(n, self.steps_sum, self.steps_sq_sum)
+        out["mean_stop_steps"], out["mean_stop_steps_se"] = stop_mean, stop_se
+        out["mean_completion_time_s"] = step_mean * dt
+        out["mean_completion_time_s_se"] = step_se * dt
+        out["timeouts"] = self.timeouts
+        return out
+
+
+def _mean_and_se(n: int, total: int, sq_total: int) -> tuple[float, float]:
+    """Mean and standard error from exact integer sums (ddof = 1)."""
     if n == 0:
         return float("nan"), float("nan")
-    se = float(np.std(x, ddof=1) / np.sqrt(n)) if n > 1 else 0.0
-    return float(np.mean(x)), se
+    mean = total / n
+    if n == 1:
+        return mean, 0.0
+    # n * sum(x^2) - (sum x)^2 is an exact integer: no cancellation error
+    var = (n * sq_total - total * total) / (n * (n - 1))
+    return mean, float(np.sqrt(max(var, 0.0) / n))
 
 
 def aggregate(outcomes: TrialOutcomes, dt: float) -> dict[str, float | int]:
-    """Per-condition statistics with Monte Carlo standard errors.
-
-    Rates per 10,000 trials use the binomial standard error sqrt(p (1 - p) / n).
-    """
-    n = len(outcomes)
-    out: dict[str, float | int] = {"trials": n}
-    for key, flags in (
-        ("collisions", outcomes.collided),
-        ("swept_collisions", outcomes.swept_collided),
-    ):
-        count = int(np.count_nonzero(flags))
-        p = count / n if n else float("nan")
-        out[key] = count
-        out[f"{key}_per_10k"] = 1e4 * p
-        out[f"{key}_per_10k_se"] = 1e4 * float(np.sqrt(p * (1.0 - p) / n)) if n else float("nan")
-    out["mean_stop_steps"], out["mean_stop_steps_se"] = mean_and_se(outcomes.stop_steps)
-    out["mean_completion_time_s"], out["mean_completion_time_s_se"] = mean_and_se(
-        outcomes.completion_time_s(dt)
-    )
-    out["timeouts"] = int(np.count_nonzero(outcomes.timed_out))
-    return out
+    """Per-condition statistics of a set of trials (see `ConditionTotals.statistics`)."""
+    return ConditionTotals.of(outcomes).statistics(dt)
