@@ -1,0 +1,189 @@
+"""Studies beyond the paper: non-Gaussian dependence, conformal calibration, coverage maps,
+the budget interface's guarantee, and errors correlated in time.
+
+Each study returns plain rows; `composim paper` writes them in an extensions section of its
+output, separate from the reproduction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.special import ndtr
+
+from estimators import MarginalReport
+from estimators.dependence import GaussianErrorLaw
+from estimators.interfaces import Evidence, make_interface
+from sim import metrics
+from sim.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
+from sim.openloop import OpenLoopConfig, run_openloop
+
+MARGINALS = ("gaussian", "laplace", "t:5", "uniform")
+COPULAS = ("gaussian", "t:4", "clayton", "gumbel", "frank")
+BUDGET_BOUNDS = (0.0, 0.3, 0.6, 0.9, 1.0)
+
+
+@dataclass(frozen=True)
+class ExtensionsConfig:
+    """Parameters of the extension studies (the paper's model unless said otherwise)."""
+
+    seed: int = 20260719
+    sigma_p: float = 0.30  # [m]
+    sigma_v: float = 0.20  # [m/s]
+    horizon: float = 3.0  # [s]
+    dependence_rho: float = 0.6  # reachable by every copula listed, both tails
+    dependence_samples: int = 100_000
+    dependence_interfaces: tuple[str, ...] = ("independence", "oracle", "empirical", "conformal")
+    levels: tuple[str, ...] = ("0.5", "0.8", "0.95")
+    map_horizons: tuple[float, ...] = tuple(np.round(np.linspace(-4.0, 4.0, 33), 2))
+    map_rho: tuple[float, ...] = tuple(np.round(np.linspace(-1.0, 1.0, 41), 2))
+    temporal_phi: tuple[float, ...] = (0.0, 0.5, 0.9)
+    temporal_rho: tuple[float, ...] = (-0.9, 0.9)
+    closedloop_interfaces: tuple[str, ...] = (
+        "independence",
+        "empirical",
+        "oracle",
+        "robust",
+        "conformal",
+    )
+    trials: int = 30_000
+
+    def quick(self) -> ExtensionsConfig:
+        """A tenth of the samples and trials."""
+        return replace(
+            self, dependence_samples=self.dependence_samples // 10, trials=self.trials // 10
+        )
+
+
+def dependence_study(config: ExtensionsConfig) -> list[dict]:
+    """Open-loop coverage for every marginal x copula at one rho: Gaussian interfaces that
+    know the true variance still miss when the composed error is not Gaussian; the
+    distribution-free conformal interface does not."""
+    rows = []
+    for marginals in MARGINALS:
+        for dependence in COPULAS:
+            ol = OpenLoopConfig(
+                rho=(config.dependence_rho,),
+                interfaces=config.dependence_interfaces,
+                sigma_p=config.sigma_p,
+                sigma_v=config.sigma_v,
+                horizon=(config.horizon,),
+                samples=config.dependence_samples,
+                levels=config.levels,
+                seed=config.seed,
+                marginals=marginals,
+                dependence=dependence,
+            )
+            for row in run_openloop(ol):
+                n = config.dependence_samples
+                rows.append(
+                    {
+                        "marginals": marginals,
+                        "dependence": dependence,
+                        "rho": row["rho"],
+                        "achieved_rho": row["achieved_rho"],
+                        "interface": row["interface"],
+                        "component_coverage": row["component_coverage"],
+                        "coverage": row["coverage"],
+                        "coverage_se": {
+                            lv: metrics.binomial_se(float(lv), n) for lv in config.levels
+                        },
+                        "brier": row["brier"],
+                        "ece": row["ece"],
+                    }
+                )
+    return rows
+
+
+def coverage_map(config: ExtensionsConfig, level: float = 0.95) -> list[dict]:
+    """Analytic coverage (paper Eq. 5) of each Gaussian interface over horizon x rho.
+
+    Independence turns from conservative to overconfident with the sign of h rho; the
+    budget interface is conservative exactly where h rho <= |h| RB.
+    """
+    reports = MarginalReport(config.sigma_p, config.sigma_v)
+    names = ("independence", "robust", *(f"budget:{b:g}" for b in BUDGET_BOUNDS[1:-1]))
+    z = metrics.central_quantile(level)
+    h = np.asarray(config.map_horizons, dtype=float)
+    rows = []
+    for rho in config.map_rho:
+        law = GaussianErrorLaw(config.sigma_p, config.sigma_v, rho)
+        s_true = np.sqrt(np.maximum(law.composed_variance(h), 0.0))
+        for name in names:
+            s_i = np.sqrt(make_interface(name, reports, Evidence()).composed_variance(h))
+            with np.errstate(divide="ignore"):
+                cov = np.where(
+                    s_true > 0, 2.0 * ndtr(z * s_i / np.where(s_true > 0, s_true, 1)) - 1, 1.0
+                )
+            rows.extend(
+                {"interface": name, "rho": rho, "horizon": float(hk), "coverage": float(c)}
+                for hk, c in zip(h, cov, strict=True)
+            )
+    return rows
+
+
+def budget_guarantee(config: ExtensionsConfig, level: float = 0.95) -> list[dict]:
+    """Coverage of budget:RB against the true rho at the paper's horizon, with the check
+    that it is at least nominal exactly when the declared bound covers rho (h rho <= |h| RB)."""
+    reports = MarginalReport(config.sigma_p, config.sigma_v)
+    z = metrics.central_quantile(level)
+    h = config.horizon
+    rows = []
+    for bound in BUDGET_BOUNDS:
+        s_i = float(
+            np.sqrt(make_interface(f"budget:{bound:g}", reports, Evidence()).composed_variance(h))
+        )
+        for rho in config.map_rho:
+            s_true = float(
+                np.sqrt(
+                    max(
+                        float(
+                            GaussianErrorLaw(config.sigma_p, config.sigma_v, rho).composed_variance(
+                                h
+                            )
+                        ),
+                        0.0,
+                    )
+                )
+            )
+            cov = 1.0 if s_true == 0 else float(2.0 * ndtr(z * s_i / s_true) - 1.0)
+            covered = h * rho <= abs(h) * bound
+            rows.append(
+                {
+                    "bound": bound,
+                    "rho": rho,
+                    "coverage": cov,
+                    "bound_covers_rho": bool(covered),
+                    "at_least_nominal": bool(cov >= level - 1e-12),
+                }
+            )
+    return rows
+
+
+def temporal_study(config: ExtensionsConfig) -> list[dict]:
+    """Closed loop with errors correlated in time (AR(1) with coefficient phi)."""
+    rows = []
+    for phi in config.temporal_phi:
+        cl = ClosedLoopConfig(
+            rho=config.temporal_rho,
+            interfaces=config.closedloop_interfaces,
+            trials=config.trials,
+            seed=config.seed,
+            sigma_p=config.sigma_p,
+            sigma_v=config.sigma_v,
+            temporal_phi=phi,
+        )
+        document = closedloop_document(cl, run_closedloop(cl))
+        rows.extend({"temporal_phi": phi, **row} for row in document["rows"])
+    return rows
+
+
+def run_extensions(config: ExtensionsConfig) -> dict[str, list[dict]]:
+    """Every extension study, keyed by the name of its table."""
+    return {
+        "dependence": dependence_study(config),
+        "coverage_map": coverage_map(config),
+        "budget_guarantee": budget_guarantee(config),
+        "temporal": temporal_study(config),
+    }
