@@ -8,7 +8,7 @@ of the mean difference in stop steps.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import binom
+from scipy.special import bdtr
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
@@ -20,7 +20,7 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     n = only_a + only_b
     if n == 0:
         return 1.0
-    return float(min(1.0, 2.0 * binom.cdf(min(only_a, only_b), n, 0.5)))
+    return float(min(1.0, 2.0 * bdtr(min(only_a, only_b), n, 0.5)))
 
 
 def paired_bootstrap_ci(
