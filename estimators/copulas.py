@@ -266,7 +266,7 @@ class CopulaErrorLaw:
     def composed_variance(self, horizon):
         h = np.asarray(horizon, dtype=float)
         sp, sv = self.sigma_p, self.sigma_v
-        return sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv
+        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
 
     def standardised(self, z1, z2):
         """Unit-variance errors (before scaling by sigma) from standard normals."""

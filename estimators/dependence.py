@@ -47,7 +47,7 @@ class GaussianErrorLaw:
         """True variance of e_h = e_p + h e_v at horizon h [s] (the paper's Eq. 3) [m^2]."""
         h = np.asarray(horizon, dtype=float)
         sp, sv = self.sigma_p, self.sigma_v
-        return sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv
+        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
 
     def from_standard_normals(
         self, z1: np.ndarray, z2: np.ndarray

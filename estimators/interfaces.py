@@ -49,14 +49,29 @@ class GaussianPrediction:
         return ndtri(0.5 * (1.0 + level)) * self.std
 
     def probability_within(self, radius: float) -> np.ndarray:
-        """P(|Y| <= radius) under this law: the conflict risk for a zone at 0."""
+        """P(|Y| <= radius) under this law: the conflict risk for a zone at 0.
+
+        A degenerate law (zero variance) is a point mass: the risk is 1 inside, 0 outside.
+        """
         s = self.std
-        return ndtr((radius - self.mean) / s) - ndtr((-radius - self.mean) / s)
+        if np.all(s > 0):
+            return ndtr((radius - self.mean) / s) - ndtr((-radius - self.mean) / s)
+        safe = np.where(s > 0, s, 1.0)
+        smooth = ndtr((radius - self.mean) / safe) - ndtr((-radius - self.mean) / safe)
+        return np.where(s > 0, smooth, (np.abs(self.mean) <= radius).astype(float))
 
     def nll(self, truth: np.ndarray) -> np.ndarray:
-        """Negative log density of the truth under this law, per sample [nats]."""
+        """Negative log density of the truth under this law, per sample [nats].
+
+        A degenerate law has density +inf at its mean (NLL -inf) and 0 elsewhere (+inf).
+        """
         e = np.asarray(truth) - self.mean
-        return 0.5 * (LOG_2PI + np.log(self.variance) + e * e / self.variance)
+        v = np.asarray(self.variance, dtype=float)
+        if np.all(v > 0):
+            return 0.5 * (LOG_2PI + np.log(v) + e * e / v)
+        safe = np.where(v > 0, v, 1.0)
+        regular = 0.5 * (LOG_2PI + np.log(safe) + e * e / safe)
+        return np.where(v > 0, regular, np.where(e == 0, -np.inf, np.inf))
 
 
 @dataclass(frozen=True)
@@ -230,7 +245,8 @@ class Oracle(Interface):
     def composed_variance(self, horizon):
         h = np.asarray(horizon, dtype=float)
         sp, sv = self.reports.sigma_p, self.reports.sigma_v
-        return sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv
+        # |rho| = 1 can cancel exactly (e.g. h = sigma_p / sigma_v): no negative rounding
+        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
 
     def assumed_covariance(self, horizon):
         sp, sv = self.reports.sigma_p, self.reports.sigma_v
@@ -260,7 +276,7 @@ class Empirical(Interface):
     def composed_variance(self, horizon):
         h = np.asarray(horizon, dtype=float)
         c = self.covariance
-        return c[0, 0] + h * h * c[1, 1] + 2.0 * h * c[0, 1]
+        return np.maximum(c[0, 0] + h * h * c[1, 1] + 2.0 * h * c[0, 1], 0.0)
 
     def assumed_covariance(self, horizon):
         return self.covariance.copy()

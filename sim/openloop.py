@@ -74,6 +74,10 @@ def composed_samples(law, horizon: float, samples: OpenLoopSamples, radius: floa
     """The composed errors and conflict events of `law` at `horizon` on the matched draws."""
     e_p, e_v = law.from_standard_normals(samples.z[0], samples.z[1])
     e_h = e_p + horizon * e_v
+    # A degenerate law (|rho| = 1 at h = -rho sigma_p / sigma_v) has e_h = 0 exactly; the
+    # sum above leaves rounding noise of a few ulps of its terms, which is set back to 0.
+    rounding = 8.0 * np.finfo(float).eps * (np.abs(e_p) + np.abs(horizon * e_v))
+    e_h = np.where(np.abs(e_h) <= rounding, 0.0, e_h)
     # the true future is p_h = m - e_h for a predicted mean m
     event = np.abs(samples.means - e_h) <= radius
     return ComposedSamples(e_p, e_v, e_h, samples.means, event)
