@@ -645,6 +645,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except Exception:  # an internal failure: say so, with the traceback for a bug report
+        import traceback
+
+        traceback.print_exc()
+        print("composim: internal error (this is a bug; the traceback is above)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
