@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import betaincinv, ndtr
 
 from estimators import MarginalReport
 from estimators.dependence import GaussianErrorLaw
@@ -34,6 +34,7 @@ class ExtensionsConfig:
     horizon: float = 3.0  # [s]
     dependence_rho: float = 0.6  # reachable by every copula listed, both tails
     dependence_samples: int = 100_000
+    n_cal: int = 1000  # calibration samples of the empirical and conformal interfaces
     dependence_interfaces: tuple[str, ...] = ("independence", "oracle", "empirical", "conformal")
     levels: tuple[str, ...] = ("0.5", "0.8", "0.95")
     map_horizons: tuple[float, ...] = tuple(np.round(np.linspace(-4.0, 4.0, 33), 2))
@@ -71,6 +72,7 @@ def dependence_study(config: ExtensionsConfig) -> list[dict]:
                 horizon=(config.horizon,),
                 samples=config.dependence_samples,
                 levels=config.levels,
+                n_cal=config.n_cal,
                 seed=config.seed,
                 marginals=marginals,
                 dependence=dependence,
@@ -91,9 +93,26 @@ def dependence_study(config: ExtensionsConfig) -> list[dict]:
                         },
                         "brier": row["brier"],
                         "ece": row["ece"],
+                        "conformal_band": (
+                            {lv: conformal_band(float(lv), config.n_cal) for lv in config.levels}
+                            if row["interface"] == "conformal"
+                            else None
+                        ),
                     }
                 )
     return rows
+
+
+def conformal_band(level: float, n_cal: int, mass: float = 0.95) -> list[float]:
+    """Central `mass` interval of split-conformal coverage given one calibration set.
+
+    With k = ceil((n + 1) level), the coverage conditional on the calibration set is
+    Beta(k, n + 1 - k) for continuous scores (Vovk 2012), so this band, not the test-sample
+    error alone, says whether a single run's coverage is consistent with the guarantee.
+    """
+    k = int(np.ceil((n_cal + 1) * level))
+    tail = 0.5 * (1.0 - mass)
+    return [float(betaincinv(k, n_cal + 1 - k, q)) for q in (tail, 1.0 - tail)]
 
 
 def coverage_map(config: ExtensionsConfig, level: float = 0.95) -> list[dict]:

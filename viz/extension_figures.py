@@ -115,6 +115,16 @@ def dependence(rows: list[dict], *, level: str = "0.5", label: str = "") -> obje
                             x.append(j - 0.4 + width * (k + 0.5))
                             y.append(r["coverage"][level])
                             e.append(1.96 * r["coverage_se"][level])
+                            if r.get("conformal_band"):
+                                lo, hi = r["conformal_band"][level]
+                                ax.plot(
+                                    [x[-1], x[-1]],
+                                    [lo, hi],
+                                    color="#BBBBBB",
+                                    linewidth=3.0,
+                                    zorder=0,
+                                    solid_capstyle="butt",
+                                )
                 style = interface_style(name)
                 ax.errorbar(x, y, yerr=e, **{**style_kwargs(style), "linestyle": "none"})
             ax.axhline(nominal, color="#555555", linewidth=0.8, linestyle=(0, (4, 2)), zorder=0)
