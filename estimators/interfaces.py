@@ -316,7 +316,7 @@ class Budget(Interface):
 
     @property
     def name(self) -> str:
-        return f"budget:{self.bound:g}"
+        return f"budget:{format_parameter(self.bound)}"
 
     def composed_variance(self, horizon):
         h = np.asarray(horizon, dtype=float)
@@ -415,10 +415,15 @@ def parse_interface_name(name: str) -> tuple[str, float | None]:
     return kind, value
 
 
+def format_parameter(value: float) -> str:
+    """Shortest spelling that reads back as the same float (0.50 -> 0.5, 1.0 -> 1)."""
+    return np.format_float_positional(float(value), trim="-")
+
+
 def canonical_interface_name(name: str) -> str:
     """The registry's spelling of an interface name (``budget:0.50`` -> ``budget:0.5``)."""
     kind, param = parse_interface_name(name)
-    return kind if param is None else f"{kind}:{param:g}"
+    return kind if param is None else f"{kind}:{format_parameter(param)}"
 
 
 def make_interface(name: str, reports: MarginalReport, evidence: Evidence) -> Interface:

@@ -14,8 +14,9 @@ def _inside_interval(start, end, half_width):
     b = np.asarray(end, dtype=float) - a
     moving = b != 0.0
     safe_b = np.where(moving, b, 1.0)
-    s1 = (-half_width - a) / safe_b
-    s2 = (half_width - a) / safe_b
+    with np.errstate(over="ignore"):  # a tiny displacement gives +-inf bounds: still correct
+        s1 = (-half_width - a) / safe_b
+        s2 = (half_width - a) / safe_b
     lo = np.where(moving, np.minimum(s1, s2), np.where(np.abs(a) <= half_width, 0.0, 1.0))
     hi = np.where(moving, np.maximum(s1, s2), np.where(np.abs(a) <= half_width, 1.0, 0.0))
     still_outside = ~moving & (np.abs(a) > half_width)

@@ -22,6 +22,13 @@ from sim.options import UsageError
 MANIFEST = "manifest.json"
 
 
+def _file_mode() -> int:
+    """The mode a plain open() would give a new file (0666 less the umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same directory and a rename."""
     path = Path(path)
@@ -32,6 +39,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _file_mode())  # mkstemp creates 0600; results are for everyone to read
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -152,6 +160,7 @@ class RunDirectory:
         os.close(fd)
         try:
             pq.write_table(table, tmp)
+            os.chmod(tmp, _file_mode())
             os.replace(tmp, p)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):

@@ -1,0 +1,155 @@
+"""Finite joint calibration study (SPEC section 5) against its chi-square closed form.
+
+The empirical composed variance C_pp + h^2 C_vv + 2h C_pv is the ddof=1 sample variance of
+the composed calibration errors, so (n_cal - 1) s_I^2 / s_true^2 ~ chi2(n_cal - 1) for every
+rho with s_true > 0. The analytic coverage 2 Phi(z_c s_I / s_true) - 1 is a monotone map of
+that chi-square, which gives the fraction within tolerance and the coverage quantiles in
+closed form.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sim.calibration import CalibrationStudyConfig, run_calibration_study
+
+N_SE = 4.0
+P_4SIGMA = 2 * stats.norm.sf(N_SE)
+
+ROW_KEYS = {
+    "rho",
+    "n_cal",
+    "reps",
+    "tolerance",
+    "fraction_within_tolerance",
+    "analytic_coverage_quantiles",
+    "test_coverage_quantiles",
+}
+
+
+def ratio_squared(coverage, level):
+    """(s_I / s_true)^2 at which the analytic coverage equals `coverage`."""
+    return (stats.norm.ppf(0.5 + coverage / 2) / stats.norm.ppf(0.5 + level / 2)) ** 2
+
+
+def analytic_coverage_cdf(coverage, n_cal, level):
+    """P(analytic coverage <= coverage) when (n - 1) ratio^2 ~ chi2(n - 1)."""
+    return stats.chi2.cdf((n_cal - 1) * ratio_squared(coverage, level), n_cal - 1)
+
+
+def fraction_within_closed_form(n_cal, level, tolerance):
+    """P(|analytic coverage - level| <= tolerance) under the chi-square law."""
+    hi = min(level + tolerance, 1.0 - 1e-16)
+    return analytic_coverage_cdf(hi, n_cal, level) - analytic_coverage_cdf(
+        level - tolerance, n_cal, level
+    )
+
+
+@pytest.fixture(scope="module")
+def study():
+    """The paper's study (400 reps, rho = +-0.9, every n_cal) with a non-default seed."""
+    config = CalibrationStudyConfig(seed=424242)
+    return config, run_calibration_study(config)
+
+
+def test_rows_and_keys(study):
+    """One row per (rho, n_cal), rho-major, with exactly the SPEC keys."""
+    config, rows = study
+    assert [(r["rho"], r["n_cal"]) for r in rows] == [
+        (rho, n) for rho in config.rho for n in config.n_cal
+    ]
+    for row in rows:
+        assert set(row) == ROW_KEYS
+        assert set(row["analytic_coverage_quantiles"]) == {"0.05", "0.5", "0.95"}
+        assert set(row["test_coverage_quantiles"]) == {"0.05", "0.5", "0.95"}
+        assert row["reps"] == config.reps and row["tolerance"] == config.tolerance
+
+
+def test_fraction_within_tolerance_matches_chi_square(study):
+    """Each row's fraction is Binomial(reps, p_chi2) / reps: exact binomial test at 4 sigma."""
+    config, rows = study
+    for row in rows:
+        p = fraction_within_closed_form(row["n_cal"], config.level, config.tolerance)
+        k = round(row["fraction_within_tolerance"] * config.reps)
+        assert stats.binomtest(k, config.reps, p).pvalue >= P_4SIGMA, (row, p)
+
+
+def test_fraction_within_tolerance_grows_with_n_cal(study):
+    """More calibration data, better calibrated: the fraction at 1000 is >= the one at 25."""
+    _, rows = study
+    for rho in (-0.9, 0.9):
+        by_n = {r["n_cal"]: r["fraction_within_tolerance"] for r in rows if r["rho"] == rho}
+        assert by_n[1000] >= by_n[25]
+        assert by_n[1000] > 0.95 > by_n[25]  # closed form: 0.9997 and 0.46
+
+
+def test_analytic_coverage_quantiles_match_chi_square(study):
+    """F(sample q-quantile) is within 4 SE sqrt(q (1 - q) / reps) of q, F the closed-form CDF.
+
+    This also puts the median analytic coverage near 0.95 for every n_cal.
+    """
+    config, rows = study
+    for row in rows:
+        for q_text, value in row["analytic_coverage_quantiles"].items():
+            q = float(q_text)
+            f = analytic_coverage_cdf(value, row["n_cal"], config.level)
+            assert abs(f - q) <= N_SE * np.sqrt(q * (1 - q) / config.reps), (row, q_text)
+        assert abs(row["analytic_coverage_quantiles"]["0.5"] - config.level) < 0.01
+
+
+def test_small_calibration_sets_follow_chi_square_closely():
+    """20,000 reps at n_cal in {3, 5, 25}: quantiles and fractions match the chi-square law
+    to 4 SE of 0.0035, which resolves e.g. a ddof = 0 covariance (a 4% variance bias at 25)."""
+    config = CalibrationStudyConfig(
+        rho=(0.6,), n_cal=(3, 5, 25), reps=20_000, test_samples=10, seed=8
+    )
+    for row in run_calibration_study(config):
+        for q_text, value in row["analytic_coverage_quantiles"].items():
+            q = float(q_text)
+            f = analytic_coverage_cdf(value, row["n_cal"], config.level)
+            assert abs(f - q) <= N_SE * np.sqrt(q * (1 - q) / config.reps), (row, q_text)
+        p = fraction_within_closed_form(row["n_cal"], config.level, config.tolerance)
+        k = round(row["fraction_within_tolerance"] * config.reps)
+        assert stats.binomtest(k, config.reps, p).pvalue >= P_4SIGMA, (row, p)
+
+
+def test_test_coverage_tracks_analytic_coverage(study):
+    """Test coverage = analytic coverage + binomial noise of sd <= 0.5 / sqrt(test_samples).
+
+    A quantile moves by at most the largest per-repetition noise; 5 sd bounds it over
+    400 repetitions (probability of exceeding it about 2e-4).
+    """
+    config, rows = study
+    bound = 5 * 0.5 / np.sqrt(config.test_samples)
+    for row in rows:
+        for q in ("0.05", "0.5", "0.95"):
+            gap = row["test_coverage_quantiles"][q] - row["analytic_coverage_quantiles"][q]
+            assert abs(gap) <= bound, (row, q)
+
+
+def test_study_is_deterministic():
+    """Same seed, identical rows."""
+    config = CalibrationStudyConfig(reps=20, n_cal=(25, 100), test_samples=500, seed=5)
+    assert run_calibration_study(config) == run_calibration_study(config)
+
+
+def test_cli_calibration_json(cli):
+    """`composim calibration --format json` rows carry exactly the SPEC keys."""
+    status, out, err = cli(
+        "calibration",
+        "--reps",
+        "30",
+        "--n-cal",
+        "25,100",
+        "--rho=-0.9",
+        "--test-samples",
+        "1000",
+        "--format",
+        "json",
+    )
+    assert status == 0, err
+    rows = json.loads(out)["rows"]
+    assert [(r["rho"], r["n_cal"]) for r in rows] == [(-0.9, 25), (-0.9, 100)]
+    assert all(set(r) == ROW_KEYS for r in rows)

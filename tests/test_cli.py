@@ -1,0 +1,180 @@
+"""The command line's contract on bad input: exit 2, one line `composim: error: ...` on
+stderr, no traceback, nothing on stdout and nothing written (SPEC section 7)."""
+
+import signal
+
+import pytest
+
+from sim.cli import main
+
+# Bad values every command checks the same way. argparse needs `--opt=-x` for negatives.
+COMMON = [
+    ("--rho=1.5",),  # |rho| > 1
+    ("--rho=-1.01",),
+    ("--rho=nan",),
+    ("--rho=inf",),
+    ("--rho=0.1,,0.2",),  # malformed list
+    ("--rho=abc",),
+    ("--sigma-p=0",),  # sigma <= 0
+    ("--sigma-v=-0.2",),
+    ("--sigma-p=inf",),
+    ("--sigma-v=nan",),
+    ("--n-cal=2",),  # n_cal < 3
+    ("--seed=-1",),
+    ("--seed=1.5",),
+    ("--format=xml",),
+    ("--no-such-option",),
+]
+SPECIFIC = {
+    "openloop": [
+        ("--levels=0,0.5",),  # levels outside (0, 1)
+        ("--levels=1",),
+        ("--levels=0.5,1.2",),
+        ("--levels=0.1,,0.2",),
+        ("--levels=abc",),
+        ("--samples=0",),  # samples < 1
+        ("--samples=-5",),
+        ("--samples=inf",),
+        ("--interface=oracel",),  # unknown interface
+        ("--interface=budget:1.5",),  # RB outside [0, 1]
+        ("--interface=budget:nan",),
+        ("--interface=oracle,,robust",),
+        ("--horizon=nan",),
+        ("--horizon=-inf",),
+        ("--radius=0",),
+    ],
+    "calibration": [
+        ("--n-cal=25,,50",),
+        ("--n-cal=abc",),
+        ("--n-cal=-25",),
+        ("--reps=0",),
+        ("--tolerance=0",),
+        ("--tolerance=1.5",),
+        ("--test-samples=0",),
+        ("--horizon=inf",),
+    ],
+    "closedloop": [
+        ("--alpha=0",),  # alpha outside (0, 1)
+        ("--alpha=1",),
+        ("--alpha=1.5",),
+        ("--alpha=-0.1",),
+        ("--alpha=nan",),
+        ("--alpha=0.05,,0.1",),
+        ("--trials=-5",),  # negative trial count
+        ("--trials=0",),
+        ("--radius=0",),  # radius <= 0
+        ("--radius=-1",),
+        ("--engine=foo",),  # unknown engine
+        ("--interface=robustt",),
+        ("--interface=budget:1.5",),
+        ("--max-steps=0",),
+        ("--chunk-trials=0",),
+    ],
+    "trial": [
+        ("--index=-1",),  # index outside [0, trials)
+        ("--index=30000",),
+        ("--index=5", "--trials=5"),
+        ("--index=abc",),
+        ("--trials=-1",),
+        ("--alpha=1",),
+        ("--alpha=0",),
+        ("--radius=0",),
+        ("--interface=foo",),
+        ("--interface=budget:1.5",),
+        ("--rho=0.1,0.2",),  # trial takes one rho
+    ],
+}
+CASES = [(cmd, args) for cmd in SPECIFIC for args in COMMON + SPECIFIC[cmd]]
+
+
+def run_main(capsys, *args):
+    """Run `sim.cli.main` in this process: (exit status, stdout, stderr).
+
+    A fresh interpreter per case costs about 0.4 s; the whole matrix runs in-process, and
+    `test_bad_input_in_a_real_process` checks a sample through `python -m sim.cli`.
+    """
+    handler = signal.getsignal(signal.SIGTERM)  # main() installs its own
+    try:
+        status = main(list(args))
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def assert_usage_error(status, out, err):
+    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
+    assert status == 2, err
+    assert err.startswith("composim: error: "), err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert "Traceback" not in err
+    assert out == ""
+
+
+@pytest.mark.parametrize("case", CASES, ids=[f"{c} {' '.join(a)}" for c, a in CASES])
+def test_bad_input_exits_2_with_one_error_line(case, capsys):
+    """Every bad value of every command: exit 2 and one clear line, naming the option."""
+    cmd, args = case
+    status, out, err = run_main(capsys, cmd, *args)
+    assert_usage_error(status, out, err)
+    option = args[0].partition("=")[0]
+    if option != "--no-such-option":
+        assert option in err, err
+
+
+def test_bad_input_in_a_real_process(cli_many):
+    """Through `python -m sim.cli` (a sample of the matrix): exit 2, one line, no traceback."""
+    sample = [
+        ("openloop", "--interface=budget:1.5"),
+        ("calibration", "--rho=nan"),
+        ("closedloop", "--engine=foo"),
+        ("trial", "--index=-1"),
+    ]
+    for args, (status, out, err) in zip(sample, cli_many(sample), strict=True):
+        assert status == 2, args
+        assert_usage_error(status, out, err)
+
+
+@pytest.mark.parametrize("command", ["openloop", "closedloop", "trial"])
+def test_unknown_interface_names_valid_ones_and_closest_match(cli, command):
+    """An unknown name lists the registered interfaces and suggests the closest one."""
+    status, _, err = cli(command, "--interface=robst")
+    assert status == 2
+    assert "did you mean 'robust'" in err
+    for name in ("independence", "oracle", "empirical", "robust", "budget:RB"):
+        assert name in err
+
+
+def test_bad_input_writes_nothing(cli, tmp_path):
+    """A run refused for bad input leaves no run directory behind."""
+    out = tmp_path / "run"
+    status, _, _ = cli("closedloop", "--alpha=2", "--out", str(out))
+    assert status == 2 and not out.exists()
+
+
+def test_no_command_is_a_usage_error(cli):
+    """`composim` alone prints help to stderr and exits 2; --version exits 0."""
+    status, out, err = cli()
+    assert status == 2 and out == "" and "openloop" in err
+    status, out, _ = cli("--version")
+    assert status == 0 and out.startswith("composim ")
+
+
+@pytest.mark.parametrize("fmt", ["table", "csv"])
+def test_other_formats(cli, fmt):
+    """Table and CSV render one line per row (plus header lines) on stdout."""
+    status, out, err = cli(
+        "openloop",
+        "--samples",
+        "500",
+        "--rho=-0.9,0.9",
+        "--interface",
+        "oracle,robust",
+        "--format",
+        fmt,
+    )
+    assert status == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == (4 + 1 if fmt == "csv" else 4 + 2)
+    if fmt == "csv":
+        assert lines[0].startswith("rho,") and ",interface," in lines[0]
