@@ -27,6 +27,7 @@ class Stream(IntEnum):
     OPENLOOP_QUERIES = 4  # open-loop predicted future means m ~ U[-3, 3]
     CALIBRATION_STUDY = 5  # finite joint calibration: calibration and test sets
     BOOTSTRAP = 6  # resampling for confidence intervals
+    AUDIT_EXAMPLE = 7  # the synthetic residual log of `composim audit --example`
 
 
 def generator(seed: int, stream: Stream, *key: int) -> np.random.Generator:
