@@ -29,7 +29,7 @@ paper-quick: install
 	$(BIN)/composim paper --quick --out runs/paper-quick --force
 
 screenshot: install
-	bash benchmarks/../viz/screenshot.sh
+	bash viz/screenshot.sh
 
 bench: install
 	$(BIN)/python benchmarks/run_all.py

@@ -1,0 +1,150 @@
+"""Rerun plumbing shared by every recording: headless file streams, written atomically.
+
+A recording is written by a fresh `RecordingStream` with a file sink only (no viewer, no
+network, no global default stream) to a temporary name in the target's directory, and
+renamed into place once the stream has been flushed and its footer written. The stream's
+native threads are released before the function returns, so writing many recordings in
+one process does not accumulate threads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from sim.options import UsageError
+
+# Colours [RGB] per interface kind, shared by every view of every recording.
+INTERFACE_COLORS: dict[str, tuple[int, int, int]] = {
+    "independence": (230, 75, 60),
+    "empirical": (170, 120, 230),
+    "oracle": (70, 190, 100),
+    "robust": (80, 150, 240),
+    "conformal": (40, 200, 210),
+    "budget": (210, 160, 60),
+}
+_FALLBACK_COLORS = [(240, 120, 200), (150, 150, 150), (200, 200, 90)]
+TRUTH_COLOR = (235, 235, 235)
+# A 2D view draws y down. Logged statically on a parent entity ("world", "errors",
+# "plots"), this flips its subtree so y points up; values stay in world coordinates.
+# (Boxes2D labels ignore the flip in the 0.41 viewer: put labels on points instead.)
+FLIP_Y = rr.Transform3D(scale=[1.0, -1.0, 1.0])
+ALPHA_COLOR = (160, 160, 160)
+
+
+def entity_name(interface: str) -> str:
+    """The entity-path part of an interface: its registry name with ':' written as '_'."""
+    return interface.replace(":", "_")
+
+
+def interface_color(interface: str, i: int = 0) -> tuple[int, int, int]:
+    """Display colour of an interface (by kind, so budget:0.3 and budget:0.7 share one)."""
+    kind = interface.partition(":")[0]
+    return INTERFACE_COLORS.get(kind, _FALLBACK_COLORS[i % len(_FALLBACK_COLORS)])
+
+
+def step_index(steps, t) -> list[rr.TimeColumn]:
+    """The `step` (sequence) and `sim_time` (duration, seconds) index of a column batch."""
+    return [
+        rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
+        rr.TimeColumn("sim_time", duration=np.asarray(t, dtype=np.float64)),
+    ]
+
+
+def write_recording(
+    path: Path,
+    application_id: str,
+    log: Callable[[rr.RecordingStream], None],
+    blueprint: rrb.Blueprint | None = None,
+) -> None:
+    """Write one recording to `path` atomically, with no viewer and no network.
+
+    Args:
+        path: Final .rrd path; missing parent directories are created.
+        application_id: Rerun application id (the viewer keeps one layout per id).
+        log: Called with the open stream; logs everything the recording holds.
+        blueprint: Default layout, stored in the file and made active on open.
+
+    On any exception (including KeyboardInterrupt) the temporary file is removed and the
+    final path is left as it was: an interrupted write never looks complete.
+
+    Raises:
+        UsageError: the directory cannot be created or written.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:  # an unwritable place is bad input, not an internal failure
+        raise UsageError(f"cannot write recording '{path}' ({exc.strerror})") from None
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
+        _write_stream(tmp, application_id, log, blueprint)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def send_blueprint(stream: rr.RecordingStream, application_id: str, blueprint) -> None:
+    """`stream.send_blueprint(blueprint)` (active and default) without its thread leak.
+
+    rerun-sdk 0.41 builds the blueprint in a helper stream that it never closes: two native
+    threads (and about a megabyte) stay behind for every blueprint sent, even after
+    `flush_and_cleanup_orphaned_recordings`. This is the SDK's own
+    `create_in_memory_blueprint`, with the helper stream disconnected once it is sent.
+    """
+    bindings = rr.bindings
+    try:
+        native = bindings.new_blueprint(
+            application_id=application_id,
+            make_default=False,
+            make_thread_default=False,
+            default_enabled=True,
+        )
+        helper = rr.RecordingStream._from_native(native)
+        log_to_stream = blueprint.to_blueprint()._log_to_stream
+    except AttributeError:  # a different SDK layout: accept the leak rather than fail
+        stream.send_blueprint(blueprint, make_active=True, make_default=True)
+        return
+    try:
+        helper.set_time("blueprint", sequence=0)
+        log_to_stream(helper)
+        memory = helper.memory_recording()
+        bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
+        del memory
+    finally:
+        helper.disconnect()
+        del helper
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _write_stream(tmp: str, application_id: str, log, blueprint) -> None:
+    stream = rr.RecordingStream(application_id)
+    try:
+        stream.save(tmp)
+        # send_columns adds no wall-clock timeline; keep the few log() calls alike.
+        stream.set_log_time_enabled(False)
+        with stream:  # on exit: flush, then finalise the file sink (writes the footer)
+            log(stream)
+            if blueprint is not None:
+                # active as well as default: each file's layout matches its own entities
+                send_blueprint(stream, application_id, blueprint)
+    finally:
+        del stream
+        # frees the native threads of streams no longer referenced (2 per stream)
+        rr.bindings.flush_and_cleanup_orphaned_recordings()
