@@ -514,6 +514,185 @@ TRIAL_COLUMNS: list[Column] = [
 ]
 
 
+# ----------------------------------------------------------------------------- paper
+
+
+def cmd_paper(args) -> int:
+    import importlib
+
+    from sim.paper import Drawing, PaperConfig, StageLog, run_paper
+    from sim.rundir import RunDirectory
+
+    workers = opt.number("--workers", args.workers, lo=1, hi=64, kind=int)
+    config = PaperConfig.protocol(quick=args.quick, seed=_seed(args))
+    stages = StageLog(quiet=args.quiet)
+    run = RunDirectory(Path(args.out), command="paper", config=config.as_dict(), force=args.force)
+    callbacks = {}
+    for module, names in (
+        ("viz.figures", ("render_figures",)),
+        ("viz.trial_recording", ("record_trial",)),
+        ("viz.batch_recording", ("record_closedloop", "record_openloop")),
+    ):
+        try:
+            found = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            stages.warn(f"{module} does not exist yet: skipping {', '.join(names)}")
+            continue
+        for name in names:
+            if hasattr(found, name):
+                callbacks[name] = getattr(found, name)
+            else:
+                stages.warn(f"{module} has no {name} yet: skipping it")
+    t0 = time.perf_counter()
+    run_paper(config, run, workers=workers, log=stages, drawing=Drawing(**callbacks))
+    run.timing("total", time.perf_counter() - t0)
+    run.finish()
+    stages.note(
+        f"wrote {len(run.files) + 1} files to {run.path} in {time.perf_counter() - t0:.1f} s: "
+        + ", ".join(["manifest.json", *run.files])
+    )
+    return 0
+
+
+# ----------------------------------------------------------------------------- sweep
+
+
+def _sweep_executor(args):
+    import re
+
+    from sim.sweep import Executor, default_workers
+
+    kind = args.executor
+    if kind not in ("serial", "processes", "dask"):
+        raise UsageError(f"--executor: '{kind}' is not one of serial, processes, dask")
+    if args.scheduler is not None:
+        if kind != "dask":
+            raise UsageError("--scheduler: needs --executor dask")
+        if args.workers is not None:
+            raise UsageError("--workers: the cluster at --scheduler brings its own workers")
+        m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:]+\]|[A-Za-z0-9.-]+):(\d+)", args.scheduler)
+        if m is None or not 0 < int(m.group(3)) < 65536:
+            raise UsageError(f"--scheduler: '{args.scheduler}' is not an address tcp://HOST:PORT")
+        return Executor("dask", 0, args.scheduler)
+    if kind == "serial":
+        if args.workers is not None:
+            raise UsageError("--workers: needs --executor processes or dask")
+        return Executor("serial", 1)
+    if args.workers is None:
+        return Executor(kind, default_workers())
+    return Executor(kind, opt.number("--workers", args.workers, lo=1, hi=4096, kind=int))
+
+
+def _sweep_columns(sweep) -> list[Column]:
+    """The experiment's table columns, after a column for each other varying parameter."""
+    if sweep.experiment == "closedloop":
+        columns, shown = CLOSEDLOOP_COLUMNS, {"rho", "interface", "alpha", "trials"}
+    elif sweep.experiment == "openloop":
+        columns, shown = openloop_columns(sweep.points[0].config), {"rho", "interface"}
+    else:
+        columns, shown = CALIBRATION_COLUMNS, {"rho", "n_cal", "reps"}
+
+    def cell(value) -> str:
+        return f"{value:g}" if isinstance(value, float) else str(value)
+
+    def or_na(render):
+        def safe(row):
+            try:
+                return render(row)
+            except (KeyError, TypeError):  # a level that this grid point does not have
+                return "n/a"
+
+        return safe
+
+    varying: list[Column] = [
+        (key, lambda r, key=key: cell(r[key])) for key in sweep.varying if key not in shown
+    ]
+    return varying + [(header, or_na(render)) for header, render in columns]
+
+
+def cmd_sweep(args) -> int:
+    from sim.sweep import default_out, load_sweep, run_sweep
+
+    _format(args)
+    executor = _sweep_executor(args)
+    chunk = None
+    if args.chunk_trials is not None:
+        chunk = opt.number("--chunk-trials", args.chunk_trials, lo=1, kind=int)
+    sweep = load_sweep(Path(args.file))
+    out = Path(args.out) if args.out else default_out(Path(args.file))
+    result = run_sweep(
+        sweep, out, executor, resume=args.resume, force=args.force, chunk_trials=chunk, log=log
+    )
+    log(
+        f"sweep: {result.tasks - result.reused} of {result.tasks} tasks run in "
+        f"{result.seconds:.2f} s; results in {result.path / 'results.csv'}"
+    )
+    _emit(args, {"config": sweep.resolved, "rows": result.rows}, _sweep_columns(sweep))
+    return 0
+
+
+# ----------------------------------------------------------------------------- audit
+
+
+def cmd_audit(args) -> int:
+    from sim import audit
+    from sim.rundir import sha256
+
+    _format(args)
+    if args.example is not None:
+        if args.file is not None:
+            raise UsageError("--example: writes a log to PATH; give it without FILE")
+        path = audit.write_example_log(Path(args.example), seed=_seed(args), force=args.force)
+        log(
+            f"audit: wrote the example log {path}; audit it with:\n"
+            f"  composim audit {path} --sigmas sigma_p,sigma_v --group-by regime"
+        )
+        return 0
+    if args.file is None:
+        raise UsageError("audit needs FILE, a residual log (or --example PATH to write one)")
+    config = audit.audit_config(
+        file=args.file,
+        errors=args.errors,
+        estimate=args.estimate,
+        truth=args.truth,
+        sigmas=args.sigmas,
+        horizon=args.horizon,
+        weights=args.weights,
+        group_by=args.group_by,
+        levels=args.levels,
+        tolerance=args.tolerance,
+        bootstrap=args.bootstrap,
+        seed=args.seed,
+        drop_missing=args.drop_missing,
+    )
+    if args.out and audit.file_inside(Path(args.out), Path(args.file)):
+        raise UsageError(f"--out: '{args.out}' holds FILE; replacing it would delete the log")
+    t0 = time.perf_counter()
+    data = audit.load_log(config)
+    run = _open_run(args, "audit", config.as_dict())
+    result = audit.run_audit(config, data, curves=run is not None)
+    elapsed = time.perf_counter() - t0
+    log(f"audit: {data.n} rows audited in {elapsed:.2f} s ({config.bootstrap} bootstrap resamples)")
+    document = audit.audit_document(config, data, result)
+    if args.format == "table":
+        sys.stdout.write(audit.audit_table(document))
+    else:
+        _emit(args, document, [])
+    if run is not None:
+        from viz.audit_figures import write_audit_figures
+
+        figures = write_audit_figures(run, result, document)
+        run.write_text("audit.json", to_json(document))
+        run.write_text("audit.csv", to_csv(document["rows"]))
+        run.write_text("audit.md", audit.audit_markdown(document, figures))
+        run.manifest["input"] = {"file": data.path, "sha256": sha256(Path(data.path))}
+        run.timing("audit", elapsed)
+        run.finish()
+    return 0
+
+
 # ----------------------------------------------------------------------------- run dirs
 
 
@@ -613,6 +792,48 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(p, temporal=True)
     _add_common(p, out=False)
     p.set_defaults(func=cmd_trial)
+
+    p = sub.add_parser("paper", help="everything the paper reports, into --out (run directory)")
+    p.add_argument("--out", default="runs/paper", help="run directory (default runs/paper)")
+    p.add_argument("--quick", action="store_true", help="10x fewer samples, trials and reps")
+    p.add_argument("--force", action="store_true", help="replace an existing run directory")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--seed", default=str(DEFAULT_SEED), help="root seed (default %(default)s)")
+    p.add_argument("--workers", default="2", help="worker processes (results do not depend on it)")
+    p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("sweep", help="a parameter sweep from a sweep file (runs/*.toml)")
+    p.add_argument("file", help="sweep file: experiment, [params], [grid], [[zip]]")
+    p.add_argument("--executor", default="serial", help="serial | processes | dask; default serial")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler, tcp://HOST:PORT")
+    p.add_argument("--workers", help="worker processes (default: the usable cores)")
+    p.add_argument("--out", help="run directory (default: FILE without .toml, plus -sweep)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
+    p.add_argument("--force", action="store_true", help="replace an existing run directory")
+    p.add_argument(
+        "--chunk-trials", help="closed-loop trials per task (default 32768, or the run's)"
+    )
+    p.add_argument("--format", default="table", help="table | json | csv (default table)")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("audit", help="audit a residual log: does marginal calibration compose?")
+    p.add_argument("file", nargs="?", metavar="FILE", help="CSV or Parquet log, a row per sample")
+    p.add_argument("--errors", help="error columns (estimate - truth) (default e_p,e_v)")
+    p.add_argument("--estimate", help="estimate columns, one per module (with --truth)")
+    p.add_argument("--truth", help="truth columns, paired with --estimate")
+    p.add_argument("--sigmas", help="per module: a column of reported sigmas, a number, or fit")
+    p.add_argument("--horizon", help="two modules: horizons h [s] of e1 + h e2 (default 3.0)")
+    p.add_argument(
+        "--weights", action="append", help="weights W,W,... of sum w_i e_i; more: ';' or repeat"
+    )
+    p.add_argument("--group-by", help="audit each value of this column apart (regimes)")
+    p.add_argument("--levels", default="0.5,0.8,0.9,0.95", help="nominal coverage levels")
+    p.add_argument("--tolerance", default="0.02", help="coverage tolerance (default 0.02)")
+    p.add_argument("--bootstrap", default="1000", help="bootstrap resamples (default 1000, 0: off)")
+    p.add_argument("--drop-missing", action="store_true", help="drop rows with invalid values")
+    p.add_argument("--example", metavar="PATH", help="write a synthetic example log and exit")
+    _add_common(p)
+    p.set_defaults(func=cmd_audit)
 
     return parser
 
