@@ -111,9 +111,8 @@ def main() -> None:
     world = run_world_batch(conditions, n, **KW)
     t_world = time.perf_counter() - t
     same = all(a.equals(b) for a, b in zip(batch, world, strict=True))
-    print(
-        f"{'batch vs pymunk world, same ' + str(n) + ' trials x 2':<48s} {t_world / t_batch:8.0f} x faster, identical outcomes: {same}"
-    )
+    label = f"batch vs pymunk world, same {n} trials x 2"
+    print(f"{label:<48s} {t_world / t_batch:8.0f} x faster, identical outcomes: {same}")
 
     if not args.quick:
         print(
