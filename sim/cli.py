@@ -530,6 +530,7 @@ def cmd_paper(args) -> int:
     callbacks = {}
     for module, names in (
         ("viz.figures", ("render_figures",)),
+        ("viz.extension_figures", ("render_extension_figures",)),
         ("viz.trial_recording", ("record_trial",)),
         ("viz.batch_recording", ("record_closedloop", "record_openloop")),
     ):

@@ -40,6 +40,12 @@ from sim.closedloop import (
     trials_table,
 )
 from sim.composition import deploy_interface
+from sim.extensions import (
+    EXTENSIONS_DIR,
+    ExtensionsConfig,
+    render_extension_tables,
+    run_extensions,
+)
 from sim.openloop import (
     OpenLoopConfig,
     OpenLoopSamples,
@@ -153,6 +159,11 @@ class PaperConfig:
     def calibration(self) -> CalibrationStudyConfig:
         return replace(CalibrationStudyConfig(), reps=self.calibration_reps, seed=self.seed)
 
+    def beyond(self) -> ExtensionsConfig:
+        """The extension studies (beyond the paper), reduced like the rest when quick."""
+        full = ExtensionsConfig(seed=self.seed, n_cal=self.n_cal)
+        return full.quick() if self.quick else full
+
     def as_dict(self) -> dict:
         """The resolved configuration, every default written (for config.toml)."""
         closed = self.closedloop().as_dict()
@@ -165,6 +176,7 @@ class PaperConfig:
             "closedloop": closed,
             "sensitivity": sensitivity,
             "calibration": asdict(self.calibration()),
+            "beyond": asdict(self.beyond()),
             "scenario": scenario,
         }
 
@@ -588,12 +600,14 @@ class Drawing:
     Attributes:
         render_figures: results document -> {file name: PNG bytes}; must be picklable
             (a module-level function): it runs in a worker process when workers > 1.
+        render_extension_figures: extension rows -> {file name: PNG bytes}, likewise.
         record_trial: (path, TrialReplay) -> None.
         record_closedloop: (path, ClosedLoopConfig, rows) -> None.
         record_openloop: (path, OpenLoopConfig, rows) -> None.
     """
 
     render_figures: Callable[[dict], dict[str, bytes]] | None = None
+    render_extension_figures: Callable[[dict], dict[str, bytes]] | None = None
     record_trial: Callable | None = None
     record_closedloop: Callable | None = None
     record_openloop: Callable | None = None
@@ -640,6 +654,7 @@ def compute(
     log.start("closedloop")
     main_future = executor.submit(closedloop_stage, config.closedloop())
     sens_future = executor.submit(closedloop_stage, config.sensitivity())
+    beyond_future = executor.submit(_timed, run_extensions, config.beyond())
     t0 = time.perf_counter()
     log.start("openloop")
     openloop = openloop_stage(
@@ -667,6 +682,8 @@ def compute(
     log.done("closedloop", timings["closedloop"], f"{len(main.conditions)} conditions")
     sens, timings["sensitivity"] = sens_future.result()
     log.done("sensitivity", timings["sensitivity"], f"{len(sens.conditions)} conditions")
+    beyond, timings["extensions"] = beyond_future.result()
+    log.done("extensions", timings["extensions"], ", ".join(beyond))
     t0 = time.perf_counter()
     log.start("trials")
     replays = {}
@@ -699,6 +716,10 @@ def compute(
         "calibration": calibration,
         **checks,
         "instructive_trials": trials,
+        "extensions": {
+            **beyond,
+            "comparisons": closedloop_document(cl_config, main)["comparisons"],
+        },
     }
     # Through JSON and back, so what the tables are rendered from is what results.json holds.
     return json.loads(to_json(results)), replays, timings, main, sens
@@ -775,6 +796,11 @@ def run_paper(
         figures = None
         if drawing.render_figures is not None:
             figures = executor.submit(_timed, drawing.render_figures, results)
+        extension_figures = None
+        if drawing.render_extension_figures is not None:
+            extension_figures = executor.submit(
+                _timed, drawing.render_extension_figures, results["extensions"], results
+            )
         run.write_text(RESULTS, to_json(results))
         for name, text in report.render_tables(results).items():
             run.write_text(name, text)
@@ -784,6 +810,8 @@ def run_paper(
         for name, text in report.render_comparison(results).items():
             run.write_text(name, text)
         run.write_text("summary.csv", to_csv(summary_rows(results)))
+        for name, text in render_extension_tables(results["extensions"], results).items():
+            run.write_text(f"{EXTENSIONS_DIR}/{name}", text)
         timings["report"] = time.perf_counter() - t0
         log.done("report", timings["report"], "report.md, summary.md, summary.csv")
         t0 = time.perf_counter()
@@ -801,6 +829,11 @@ def run_paper(
             for name, data in pngs.items():
                 run.write_bytes(name, data)
             log.done("figures", timings["figures"], ", ".join(pngs))
+        if extension_figures is not None:
+            pngs, timings["extension figures"] = extension_figures.result()
+            for name, data in pngs.items():
+                run.write_bytes(f"{EXTENSIONS_DIR}/{name}", data)
+            log.done("extension figures", timings["extension figures"], ", ".join(pngs))
     for stage, seconds in timings.items():
         run.timing(stage, seconds)
     return PaperRun(config=config, results=results, replays=replays, timings=timings)

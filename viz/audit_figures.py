@@ -23,6 +23,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from viz.figures import RC, interface_style
+
 DPI = 130  # [dots per inch]
 PANEL = (3.3, 2.7)  # size of one panel [in]
 MAX_GROUPS = 6  # panels per row: the pooled log and up to 5 groups
@@ -30,30 +32,22 @@ MAX_COMPOSITIONS = 4  # rows of the coverage-against-level figure
 MAX_PAIRS = 6  # scatter figures for k modules
 CHI2_2_95 = 5.991464547107979  # chi-square quantile, 2 dof, 0.95: the 95% ellipse
 
-# Okabe-Ito colours, one marker and dash pattern per interface (greyscale-safe).
-STYLES = {
-    "independence": ("#D55E00", "o", "-", "independence"),
-    "oracle": ("#000000", "^", (0, (1, 1.5)), "oracle (log covariance)"),
-    "robust": ("#0072B2", "D", (0, (6, 2, 1.5, 2)), "robust"),
-    "budget": ("#CC79A7", "v", (0, (3, 1.5, 1, 1.5)), "budget"),
-    "conformal": ("#009E73", "s", (0, (5, 2)), "conformal (held out)"),
+# The interfaces' styles are the figures' (viz.figures), with the audit's own labels.
+AUDIT_LABELS = {
+    "independence": "independence",
+    "oracle": "oracle (log covariance)",
+    "robust": "robust",
+    "budget": "budget",
+    "conformal": "conformal (held out)",
 }
-RC = {
-    "font.size": 8.5,
-    "axes.titlesize": 9,
-    "axes.labelsize": 8.5,
-    "xtick.labelsize": 7.5,
-    "ytick.labelsize": 7.5,
-    "legend.fontsize": 7.5,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "axes.grid": True,
-    "grid.color": "#E4E4E4",
-    "grid.linewidth": 0.6,
-    "lines.linewidth": 1.4,
-    "lines.markersize": 4.5,
-    "errorbar.capsize": 2.0,
-    "legend.frameon": False,
+STYLES = {
+    name: (
+        interface_style(name).color,
+        interface_style(name).marker,
+        interface_style(name).linestyle,
+        label,
+    )
+    for name, label in AUDIT_LABELS.items()
 }
 
 

@@ -193,9 +193,13 @@ def temporal(rows: list[dict], *, label: str = "") -> object:
 
 
 def render_extension_figures(
-    extensions: dict[str, list[dict]], *, label: str = ""
+    extensions: dict[str, list[dict]], results: dict | None = None
 ) -> dict[str, bytes]:
-    """Every extension figure as PNG bytes: file name -> bytes."""
+    """Every extension figure as PNG bytes: file name -> bytes.
+
+    `results` (a paper run's results document) labels quick runs on every figure.
+    """
+    label = results["label"] if results and results.get("protocol") == "quick" else ""
     return {
         "coverage_map.png": to_png(coverage_map(extensions["coverage_map"], label=label)),
         "budget_guarantee.png": to_png(

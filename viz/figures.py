@@ -41,6 +41,7 @@ INTERFACE_STYLES: dict[str, Style] = {
     "oracle": Style("#000000", "^", (0, (1, 1.5)), "Oracle"),
     "robust": Style("#0072B2", "D", (0, (6, 2, 1.5, 2)), "Robust"),
     "budget": Style("#CC79A7", "v", (0, (3, 1.5, 1, 1.5, 1, 1.5)), "Budget"),
+    "conformal": Style("#E69F00", "P", (0, (8, 2)), "Conformal"),
 }
 COMPONENT_STYLES: dict[str, Style] = {
     "position": Style("#6E6E6E", "+", (0, (2, 1)), "Position module"),
