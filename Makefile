@@ -28,11 +28,22 @@ paper: install
 paper-quick: install
 	$(BIN)/composim paper --quick --out runs/paper-quick --force
 
+# The headless viewer needs a virtual screen and a CPU Vulkan driver (Debian packages).
+SCREENSHOT_DEBS := xvfb xauth mesa-vulkan-drivers libvulkan1 libxkbcommon-x11-0
+
 screenshot: install
+	@missing=$$(for p in $(SCREENSHOT_DEBS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing $$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	fi
 	bash viz/screenshot.sh
 
 bench: install
-	$(BIN)/python benchmarks/run_all.py
+	$(BIN)/python benchmarks/bench_core.py
+	$(BIN)/python benchmarks/bench_recording.py
+	$(BIN)/python benchmarks/bench_audit.py
+	$(BIN)/python benchmarks/bench_sweep.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
