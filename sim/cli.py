@@ -624,7 +624,14 @@ def cmd_sweep(args) -> int:
     sweep = load_sweep(Path(args.file))
     out = Path(args.out) if args.out else default_out(Path(args.file))
     result = run_sweep(
-        sweep, out, executor, resume=args.resume, force=args.force, chunk_trials=chunk, log=log
+        sweep,
+        out,
+        executor,
+        resume=args.resume,
+        force=args.force,
+        chunk_trials=chunk,
+        no_trials=args.no_trials,
+        log=log,
     )
     log(
         f"sweep: {result.tasks - result.reused} of {result.tasks} tasks run in "
@@ -814,6 +821,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--chunk-trials", help="closed-loop trials per task (default 32768, or the run's)"
     )
+    p.add_argument("--no-trials", action="store_true", help="write no per-trial Parquet parts")
     p.add_argument("--format", default="table", help="table | json | csv (default table)")
     p.set_defaults(func=cmd_sweep)
 
