@@ -127,7 +127,7 @@ class Copula:
     def sample(self, theta: float, z1: np.ndarray, z2: np.ndarray):
         """Map standard normals to the copula: returns the two margins.
 
-        Gaussian and t return normal scores (x1, x2) (a marginal then applies
+        The Gaussian copula returns normal scores (x1, x2) (a marginal then applies
         `from_normal_score`); the others return uniforms (u1, u2).
         """
         if self.kind == "gaussian":
@@ -185,7 +185,7 @@ def _gumbel_pair(theta: float, s: np.ndarray, t: np.ndarray):
     if theta <= 1.0 + 1e-12:
         return s, t
     y = np.log(t)  # y = ln w <= ln t, since K(w) >= w
-    for _ in range(60):  # Newton on f(y) = e^y (1 - y/theta) - t, increasing and concave
+    for _ in range(60):  # Newton on f(y) = e^y (1 - y/theta) - t, increasing in y <= 0
         f = np.exp(y) * (1.0 - y / theta) - t
         df = np.exp(y) * (theta - 1.0 - y) / theta
         step = f / df
@@ -199,7 +199,7 @@ def _gumbel_pair(theta: float, s: np.ndarray, t: np.ndarray):
 
 
 def parse_copula(text: str) -> Copula:
-    """Parse ``gaussian``, ``clayton``, ``gumbel``, ``frank`` or ``t:DF`` (DF > 0)."""
+    """Parse ``gaussian``, ``clayton``, ``gumbel``, ``frank`` or ``t:DF`` (DF >= 2)."""
     kind, sep, arg = text.strip().partition(":")
     if kind in ("gaussian", "clayton", "gumbel", "frank"):
         if sep:
@@ -207,8 +207,11 @@ def parse_copula(text: str) -> Copula:
         return Copula(kind)
     if kind == "t":
         df = _parameter(text, arg)
-        if not df > 0.0:
-            raise ValueError(f"dependence '{text}': DF must be positive")
+        if not df >= 2.0:
+            raise ValueError(
+                f"dependence '{text}': DF must be at least 2 (below it the solve for the "
+                "Pearson rho by quadrature is not accurate)"
+            )
         return Copula("t", df)
     raise ValueError(f"unknown dependence '{text}'; valid: gaussian, t:DF, clayton, gumbel, frank")
 
@@ -232,8 +235,8 @@ class CopulaErrorLaw:
     """Errors with the given marginals (std sigma_p, sigma_v), coupled by a copula.
 
     The copula parameter `theta` is solved at construction so that the Pearson
-    correlation of (e_p, e_v) equals `rho` (by Gauss-Hermite quadrature over the two
-    driving normals, to about 1e-6).
+    correlation of (e_p, e_v) equals `rho` (by quadrature: see `pearson_rho`; checked
+    against 4-million-sample Monte Carlo to within its error, about 3e-4).
 
     Raises:
         ValueError: the copula cannot reach `rho` with these marginals (the message
@@ -337,7 +340,9 @@ def solve_theta(marginal: Marginal, copula: Copula, rho: float) -> float:
     r_lo, r_hi = reachable_rho(marginal, copula)
     if copula.kind in ("gaussian", "t") and abs(rho) == 1.0:
         return float(rho)  # comonotone / countermonotone: identical marginals give |rho| = 1
-    if not min(r_lo, r_hi) - 1e-12 <= rho <= max(r_lo, r_hi) + 1e-12:
+    if rho == 0.0 and copula.kind in ("clayton", "gumbel"):
+        return lo  # the independence end of the parameter range
+    if not min(r_lo, r_hi) - 1e-9 <= rho <= max(r_lo, r_hi) + 1e-9:
         raise ValueError(
             f"the {copula.name} copula with {marginal.name} marginals reaches rho in "
             f"[{min(r_lo, r_hi):.3f}, {max(r_lo, r_hi):.3f}], not {rho:g}"

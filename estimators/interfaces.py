@@ -142,10 +142,15 @@ class EmpiricalPrediction:
         return np.full(np.shape(truth), np.nan)
 
 
+def conformal_rank(m: int, level: float) -> int:
+    """ceil((m + 1) level), robust to the rounding of the product (0.55 * 100 = 55.00...01)."""
+    return int(np.ceil((m + 1) * level - 1e-9))
+
+
 def conformal_quantile(scores: np.ndarray, level: float) -> float:
     """The ceil((m + 1) level)-th smallest of m scores, or inf when that exceeds m."""
     m = scores.size
-    k = int(np.ceil((m + 1) * level))
+    k = conformal_rank(m, level)
     if k > m:
         return float("inf")
     return float(np.partition(scores, k - 1)[k - 1])

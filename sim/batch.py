@@ -58,7 +58,7 @@ def run_chunk(
         x_new = np.where(go, x + step_length, x)
         y_new = y + dy[idx]
         stops += ~go
-        hit = (np.abs(x_new) <= w) & (np.abs(y_new) <= w)
+        hit = scenario.overlaps(x_new, y_new)
         if hit.any():
             new_hit = hit & ~collided[idx]
             first[idx[new_hit]] = k

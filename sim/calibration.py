@@ -2,9 +2,12 @@
 covariance needs before the composed interval is calibrated.
 
 For each rho and n_cal, `reps` repetitions each fit the empirical covariance on a fresh
-calibration set and evaluate it on a disjoint test set. Calibration and test normals are
-drawn once and shared by every rho (matched); the calibration set of size n_cal is the
-first n_cal draws of a repetition's calibration stream, so the sets are nested in n_cal.
+calibration set and evaluate it on a disjoint test set. A repetition is within tolerance
+when its analytic coverage (Eq. 5) is; for non-Gaussian error laws, where Eq. 5 does not
+hold, when its coverage on its test set is (the analytic quantiles are then null).
+Calibration and test normals are drawn once and shared by every rho (matched); the
+calibration set of size n_cal is the first n_cal draws of a repetition's calibration
+stream, so the sets are nested in n_cal.
 """
 
 from __future__ import annotations
@@ -64,9 +67,15 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
         for n_cal in config.n_cal:
             c = sample_covariance(calibration[:, :n_cal])
             std = np.sqrt(np.maximum(c[:, 0, 0] + h * h * c[:, 1, 1] + 2.0 * h * c[:, 0, 1], 0.0))
-            analytic = metrics.analytic_coverage(std, true_std, config.level)
             tested = np.mean(abs_test <= (z_c * std)[:, None], axis=1)
-            within = np.abs(analytic - config.level) <= config.tolerance
+            if law.is_gaussian:
+                analytic = metrics.analytic_coverage(std, true_std, config.level)
+                within = np.abs(analytic - config.level) <= config.tolerance
+            else:
+                # the closed form (Eq. 5) assumes a Gaussian composed error: judge each
+                # repetition by its coverage on its own held-out test set instead
+                analytic = None
+                within = np.abs(tested - config.level) <= config.tolerance
             rows.append(
                 {
                     "rho": rho,
@@ -74,8 +83,10 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
                     "reps": config.reps,
                     "tolerance": config.tolerance,
                     "fraction_within_tolerance": float(np.mean(within)),
-                    "analytic_coverage_quantiles": dict(
-                        zip(QUANTILES, np.quantile(analytic, q).tolist(), strict=True)
+                    "analytic_coverage_quantiles": (
+                        dict(zip(QUANTILES, np.quantile(analytic, q).tolist(), strict=True))
+                        if analytic is not None
+                        else dict.fromkeys(QUANTILES)
                     ),
                     "test_coverage_quantiles": dict(
                         zip(QUANTILES, np.quantile(tested, q).tolist(), strict=True)

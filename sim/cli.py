@@ -26,6 +26,17 @@ from sim.scenario import PAPER_SCENARIO
 
 PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
 
+# Upper bounds of sizes and scales: beyond them a run cannot fit in memory or float64
+# arithmetic overflows (a variance sigma^2 + h^2 sigma_v^2 must stay finite), so such a
+# value is refused as bad input instead of failing, or returning NaN, after the work.
+MAX_TRIALS = 10**9  # trials per condition [trials]; outcomes are held in memory
+MAX_SAMPLES = 10**9  # held-out or test samples [samples]
+MAX_REPS = 10**6  # repetitions of the calibration study
+MAX_N_CAL = 10**8  # calibration samples
+SIGMA_RANGE = (1e-12, 1e12)  # error standard deviations [m, m/s]
+MAX_HORIZON = 1e6  # |h| [s]
+MAX_RADIUS = 1e12  # conflict radius [m]
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, no usage dump
@@ -110,7 +121,15 @@ def _interfaces(text: str, allow_all: bool = False) -> tuple[str, ...]:
 
 
 def _sigma(option: str, text: str) -> float:
-    return opt.number(option, text, lo=0.0, lo_open=True)
+    return opt.number(option, text, lo=SIGMA_RANGE[0], hi=SIGMA_RANGE[1])
+
+
+def _radius(args) -> float:
+    return opt.number("--radius", args.radius, lo=0.0, hi=MAX_RADIUS, lo_open=True)
+
+
+def _n_cal(text: str) -> int:
+    return opt.number("--n-cal", text, lo=3, hi=MAX_N_CAL, kind=int)
 
 
 def _emit(args, document: dict, columns: list[Column]) -> None:
@@ -132,7 +151,21 @@ def _rrd_path(args) -> Path | None:
     if path.is_dir():
         raise UsageError(f"--rrd: '{path}' is a directory, not a file")
     check_new_output(path, args.force, "recording")
+    _check_writable_place("--rrd", path)
     return path
+
+
+def _check_writable_place(option: str, path: Path) -> None:
+    """Refuse, before any work, a file whose directory cannot be created or written."""
+    import os
+
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{option}: cannot write '{path}': '{parent}' is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{option}: cannot write '{path}': '{parent}' is not writable")
 
 
 # ----------------------------------------------------------------------------- openloop
@@ -154,12 +187,13 @@ def openloop_config(args):
         sigma_v=sigma_v,
         marginals=marginals,
         dependence=dependence,
-        horizon=opt.number_list("--horizon", args.horizon)[0],
-        samples=opt.number("--samples", args.samples, lo=1, kind=int),
-        n_cal=opt.number("--n-cal", args.n_cal, lo=3, kind=int),
+        horizon=opt.number_list("--horizon", args.horizon, lo=-MAX_HORIZON, hi=MAX_HORIZON)[0],
+        # two samples at least: the achieved correlation of one sample is undefined
+        samples=opt.number("--samples", args.samples, lo=2, hi=MAX_SAMPLES, kind=int),
+        n_cal=_n_cal(args.n_cal),
         levels=level_texts,
         seed=_seed(args),
-        radius=opt.number("--radius", args.radius, lo=0.0, lo_open=True),
+        radius=_radius(args),
     )
 
 
@@ -234,13 +268,15 @@ def calibration_config(args):
         rho=rho,
         marginals=marginals,
         dependence=dependence,
-        n_cal=opt.number_list("--n-cal", args.n_cal, lo=3, kind=int)[0],
-        reps=opt.number("--reps", args.reps, lo=1, kind=int),
+        n_cal=opt.number_list("--n-cal", args.n_cal, lo=3, hi=MAX_N_CAL, kind=int)[0],
+        reps=opt.number("--reps", args.reps, lo=1, hi=MAX_REPS, kind=int),
         tolerance=opt.number("--tolerance", args.tolerance, lo=0.0, hi=1.0, lo_open=True),
         sigma_p=_sigma("--sigma-p", args.sigma_p),
         sigma_v=_sigma("--sigma-v", args.sigma_v),
-        horizon=opt.number("--horizon", args.horizon),
-        test_samples=opt.number("--test-samples", args.test_samples, lo=1, kind=int),
+        horizon=opt.number("--horizon", args.horizon, lo=-MAX_HORIZON, hi=MAX_HORIZON),
+        test_samples=opt.number(
+            "--test-samples", args.test_samples, lo=1, hi=MAX_SAMPLES, kind=int
+        ),
         seed=_seed(args),
     )
 
@@ -305,14 +341,14 @@ def closedloop_config(args):
         temporal_phi=_temporal_phi(args),
         interfaces=_interfaces(args.interface),
         alpha=opt.number_list("--alpha", args.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)[0],
-        trials=opt.number("--trials", args.trials, lo=1, kind=int),
+        trials=opt.number("--trials", args.trials, lo=1, hi=MAX_TRIALS, kind=int),
         seed=_seed(args),
-        radius=opt.number("--radius", args.radius, lo=0.0, lo_open=True),
+        radius=_radius(args),
         sigma_p=_sigma("--sigma-p", args.sigma_p),
         sigma_v=_sigma("--sigma-v", args.sigma_v),
-        n_cal=opt.number("--n-cal", args.n_cal, lo=3, kind=int),
+        n_cal=_n_cal(args.n_cal),
         engine=engine,
-        chunk_trials=opt.number("--chunk-trials", args.chunk_trials, lo=1, kind=int),
+        chunk_trials=opt.number("--chunk-trials", args.chunk_trials, lo=1, hi=MAX_TRIALS, kind=int),
         scenario=_scenario(args),
     )
 
@@ -415,16 +451,16 @@ def cmd_trial(args) -> int:
     rho_values = _rho(args.rho)
     if len(rho_values) != 1:
         raise UsageError("--rho: trial takes a single value")
-    trials = opt.number("--trials", args.trials, lo=1, kind=int)
+    trials = opt.number("--trials", args.trials, lo=1, hi=MAX_TRIALS, kind=int)
     index = opt.number("--index", args.index, kind=int)
     if not 0 <= index < trials:
         raise UsageError(f"--index: {index} is outside [0, {trials}) (the batch's trials)")
     interfaces = _interfaces(args.interface, allow_all=True)
     alpha = opt.number("--alpha", args.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
-    radius = opt.number("--radius", args.radius, lo=0.0, lo_open=True)
+    radius = _radius(args)
     seed = _seed(args)
     sigma_p, sigma_v = _sigma("--sigma-p", args.sigma_p), _sigma("--sigma-v", args.sigma_v)
-    n_cal = opt.number("--n-cal", args.n_cal, lo=3, kind=int)
+    n_cal = _n_cal(args.n_cal)
     scenario = _scenario(args)
     rrd = _rrd_path(args)
     marginals, dependence = _error_model(args, rho_values, sigma_p, sigma_v)
@@ -620,7 +656,7 @@ def cmd_sweep(args) -> int:
     executor = _sweep_executor(args)
     chunk = None
     if args.chunk_trials is not None:
-        chunk = opt.number("--chunk-trials", args.chunk_trials, lo=1, kind=int)
+        chunk = opt.number("--chunk-trials", args.chunk_trials, lo=1, hi=MAX_TRIALS, kind=int)
     sweep = load_sweep(Path(args.file))
     out = Path(args.out) if args.out else default_out(Path(args.file))
     result = run_sweep(
@@ -853,13 +889,36 @@ def _version() -> str:
     return __version__
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (exit status 143).
+
+    Temporary files are removed, worker processes are ended, and the run directory's
+    manifest keeps "status": "incomplete".
+    """
+
+
 def _on_sigterm(signum, frame):
-    raise SystemExit(143)
+    raise Terminated()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `composim` console script; returns the exit status."""
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    """Entry point of the `composim` console script; returns the exit status.
+
+    0 on success, 2 on bad input (one line on stderr), 130 on SIGINT, 143 on SIGTERM,
+    1 on an internal failure (a bug: with its traceback).
+    """
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (composim embedded in a program): leave signals
+        previous = None
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -870,11 +929,21 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"composim: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        if isinstance(exc, Terminated):
+            print("composim: terminated", file=sys.stderr)
+            return 143
         print("composim: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+    except MemoryError:  # a size the machine cannot hold: say so in one line
+        print(
+            "composim: error: out of memory; use smaller sizes (--samples, --trials, --reps, "
+            "--test-samples, --chunk-trials)",
+            file=sys.stderr,
+        )
+        return 2
     except Exception:  # an internal failure: say so, with the traceback for a bug report
         import traceback
 

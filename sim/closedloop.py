@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -103,8 +104,8 @@ def comparisons(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict
     """Paired tests between every two interfaces of each (rho, alpha), on matched trials."""
     by_condition = dict(zip(result.conditions, result.outcomes, strict=True))
     out = []
-    for i_rho, rho in enumerate(config.rho):
-        for i_alpha, alpha in enumerate(config.alpha):
+    for rho in config.rho:
+        for alpha in config.alpha:
             names = config.interfaces
             for ia, a in enumerate(names):
                 for ib in range(ia + 1, len(names)):
@@ -114,7 +115,7 @@ def comparisons(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict
                     only_a = int(np.count_nonzero(oa.collided & ~ob.collided))
                     only_b = int(np.count_nonzero(ob.collided & ~oa.collided))
                     diff = oa.stop_steps.astype(np.int64) - ob.stop_steps
-                    rng = generator(config.seed, Stream.BOOTSTRAP, i_rho, i_alpha, ia, ib)
+                    rng = generator(config.seed, Stream.BOOTSTRAP, *_pair_key(rho, alpha, a, b))
                     out.append(
                         {
                             "rho": rho,
@@ -129,6 +130,17 @@ def comparisons(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict
                         }
                     )
     return out
+
+
+def _pair_key(rho: float, alpha: float, a: str, b: str) -> tuple[int, ...]:
+    """Stream key of one comparison, from its values (not its position in the lists), so
+    the same pair gets the same bootstrap whatever else the command compares."""
+    return (
+        round(rho * 1_000_000) % 2**32,
+        round(alpha * 1_000_000_000),
+        zlib.crc32(a.encode()),
+        zlib.crc32(b.encode()),
+    )
 
 
 def outcome_dict(outcomes: TrialOutcomes, i: int, dt: float) -> dict:

@@ -14,7 +14,7 @@ from scipy.special import betaincinv, ndtr
 
 from estimators import MarginalReport
 from estimators.dependence import GaussianErrorLaw
-from estimators.interfaces import Evidence, make_interface
+from estimators.interfaces import Evidence, conformal_rank, make_interface
 from sim import metrics
 from sim.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
 from sim.openloop import OpenLoopConfig, run_openloop
@@ -39,8 +39,8 @@ class ExtensionsConfig:
     n_cal: int = 1000  # calibration samples of the empirical and conformal interfaces
     dependence_interfaces: tuple[str, ...] = ("independence", "oracle", "empirical", "conformal")
     levels: tuple[str, ...] = ("0.5", "0.8", "0.95")
-    map_horizons: tuple[float, ...] = tuple(np.round(np.linspace(-4.0, 4.0, 33), 2))
-    map_rho: tuple[float, ...] = tuple(np.round(np.linspace(-1.0, 1.0, 41), 2))
+    map_horizons: tuple[float, ...] = tuple(np.round(np.linspace(-4.0, 4.0, 33), 2).tolist())
+    map_rho: tuple[float, ...] = tuple(np.round(np.linspace(-1.0, 1.0, 41), 2).tolist())
     temporal_phi: tuple[float, ...] = (0.0, 0.5, 0.9)
     temporal_rho: tuple[float, ...] = (-0.9, 0.9)
     closedloop_interfaces: tuple[str, ...] = (
@@ -112,7 +112,7 @@ def conformal_band(level: float, n_cal: int, mass: float = 0.95) -> list[float]:
     Beta(k, n + 1 - k) for continuous scores (Vovk 2012), so this band, not the test-sample
     error alone, says whether a single run's coverage is consistent with the guarantee.
     """
-    k = int(np.ceil((n_cal + 1) * level))
+    k = conformal_rank(n_cal, level)
     tail = 0.5 * (1.0 - mass)
     return [float(betaincinv(k, n_cal + 1 - k, q)) for q in (tail, 1.0 - tail)]
 

@@ -16,6 +16,7 @@ the number of workers.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -697,6 +698,7 @@ def compute(
     timings["trials"] = time.perf_counter() - t0
     log.done("trials", timings["trials"], f"{len(replays)} instructive trials replayed")
     cl_config, sens_config = config.closedloop(), config.sensitivity()
+    main_document = closedloop_document(cl_config, main)
     results = {
         "protocol": "quick" if config.quick else "paper",
         "label": protocol_label(config.quick),
@@ -706,7 +708,7 @@ def compute(
         "reliability": openloop["reliability"],
         "variance_response": openloop["variance_response"],
         "closedloop": {
-            "rows": closedloop_document(cl_config, main)["rows"],
+            "rows": main_document["rows"],
             "contrasts": contrasts(cl_config, main, "oracle"),
         },
         "sensitivity": {
@@ -718,7 +720,7 @@ def compute(
         "instructive_trials": trials,
         "extensions": {
             **beyond,
-            "comparisons": closedloop_document(cl_config, main)["comparisons"],
+            "comparisons": main_document["comparisons"],
         },
     }
     # Through JSON and back, so what the tables are rendered from is what results.json holds.
@@ -789,8 +791,12 @@ def run_paper(
 
     log = log or StageLog(quiet=True)
     drawing = drawing or Drawing()
-    executor: Executor = ProcessPoolExecutor(max_workers=workers) if workers > 1 else _Inline()
-    with executor:
+    executor: Executor = (
+        ProcessPoolExecutor(max_workers=workers, initializer=_worker_signals)
+        if workers > 1
+        else _Inline()
+    )
+    try:
         results, replays, timings, main, sens = compute(config, executor, log)
         t0 = time.perf_counter()
         figures = None
@@ -834,9 +840,39 @@ def run_paper(
             for name, data in pngs.items():
                 run.write_bytes(f"{EXTENSIONS_DIR}/{name}", data)
             log.done("extension figures", timings["extension figures"], ", ".join(pngs))
+    except BaseException:
+        _abandon(executor)  # interrupted (Ctrl-C, SIGTERM) or failed: do not wait for workers
+        raise
+    executor.shutdown()
     for stage, seconds in timings.items():
         run.timing(stage, seconds)
     return PaperRun(config=config, results=results, replays=replays, timings=timings)
+
+
+def _worker_signals() -> None:
+    """Worker initializer: Ctrl-C and SIGTERM are the driver's to handle; workers just end.
+
+    Forked workers inherit the driver's handlers: SIGINT would raise KeyboardInterrupt in
+    every worker (a traceback per idle worker), and the command line's SIGTERM handler would
+    turn the driver's `terminate()` into an exception the pool reports and survives.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _abandon(executor: Executor) -> None:
+    """End a pool's worker processes now, without waiting for the work they hold."""
+    if not isinstance(executor, ProcessPoolExecutor):
+        return
+    processes = list((executor._processes or {}).values())  # no public API before 3.14
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=1.0)
+        if process.is_alive():
+            process.kill()
+            process.join(timeout=1.0)
 
 
 def _timed(fn, *args):

@@ -930,7 +930,9 @@ def _calibration_draw(c: Comparison, v: Verdict, R: Results, numbers: dict, rho)
             return (
                 f"{head}; empirical − oracle is {paper_gap:+.{d}f} in the paper and "
                 f"{ours_gap:+.{d}f} ± {gap_se:.{d}f} (paired SE) here, while the oracles "
-                "(no calibration draw) agree within Monte Carlo error"
+                "(no calibration draw) agree within Monte Carlo error, so the difference lies "
+                "in the empirical interface (not checked that the paper's implied variance "
+                "would produce the paper's gap)"
             )
     return None
 
@@ -1465,7 +1467,7 @@ def render_report(results: dict, numbers: dict) -> str:
         f"(sensitivity suite {cfg['sensitivity']['seed']}), {R.samples:,} open-loop samples, "
         f"{R.trials:,} closed-loop trials per condition, {cfg['calibration_reps']} calibration "
         f"repetitions. Paper numbers from `sim/data/paper_numbers.toml` (compared, never used "
-        f"to compute ours).\n"
+        f"by the code that computes ours).\n"
     )
     out.append("## Summary\n")
     holds = sum(1 for q in qualitative if q["holds"])
@@ -1500,6 +1502,23 @@ def render_report(results: dict, numbers: dict) -> str:
             "full run's."
         )
     out.append("")
+    out.append("## Protocol details the paper does not state\n")
+    out.append(
+        "The closed loop needs choices the paper leaves open; composim takes them from its "
+        "specification (SPEC.md, section 4), and the closed-loop agreements below hold under "
+        "them: the conflict radius r = 0.50 m of the risk q = P(|Y| <= r) (the open-loop "
+        "conflict threshold; the specification chose it because mean stop steps then land "
+        "near the paper's), the commit rule (the robot no longer stops once x > 0.30 m), the "
+        "collision test after each move, a goal tolerance of 1e-9 m, and a timeout after 150 "
+        "steps. These settings move the results (`composim closedloop --radius` shows by "
+        "how much: a tenth of a metre of radius moves the stop steps at rho = -0.9 by about "
+        "a step). Since the commit line equals the "
+        "collision half-width, a robot at x = -0.2, 0 or +0.2 m that decides to stop stays "
+        "inside the collision box: most collisions at rho = -0.9 are of that kind (the "
+        "obstacle runs into a robot waiting in its lane). The empirical interface's "
+        "calibration set is a draw of its own (our seed's, not the paper's), so its rows are "
+        "compared with the draw-to-draw spread in mind.\n"
+    )
     out.append("## How a verdict is computed\n")
     out.append(
         "Both the paper's number and ours are Monte Carlo estimates of the same quantity under "

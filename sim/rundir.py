@@ -52,27 +52,37 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def _toml_value(value) -> str:
+    if hasattr(value, "item") and not isinstance(value, list | tuple | dict):
+        value = value.item()  # NumPy scalars: plain Python values
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int | float):
         return repr(value)
     if isinstance(value, str):
         return json.dumps(value)
-    if value is None:
-        return '"none"'
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
 
 
+def _toml_line(key: str, value) -> str:
+    # TOML has no null: an unset value is written as a comment, so the file still parses
+    return f"# {key} is not set" if value is None else f"{key} = {_toml_value(value)}"
+
+
 def to_toml(config: dict) -> str:
-    """A flat-or-one-level-nested dict as TOML (scalars first, then tables)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in config.items() if not isinstance(v, dict)]
-    for k, v in config.items():
-        if isinstance(v, dict):
-            lines.append(f"\n[{k}]")
-            lines.extend(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
-    return "\n".join(lines) + "\n"
+    """A flat-or-nested dict as TOML (scalars first, then tables, nested tables dotted)."""
+
+    def table(prefix: str, d: dict) -> list[str]:
+        lines = [_toml_line(k, v) for k, v in d.items() if not isinstance(v, dict)]
+        for k, v in d.items():
+            if isinstance(v, dict):
+                name = f"{prefix}.{k}" if prefix else k
+                lines.append(f"\n[{name}]")
+                lines.extend(table(name, v))
+        return lines
+
+    return "\n".join(table("", config)) + "\n"
 
 
 def sha256(path: Path) -> str:
@@ -103,6 +113,12 @@ class RunDirectory:
         check_new_output(self.path, force)
         if self.path.exists() and not self.path.is_dir():
             raise UsageError(f"--out '{self.path}' exists and is not a directory")
+        not_a_run = not (self.path / MANIFEST).is_file()
+        if self.path.is_dir() and any(self.path.iterdir()) and not_a_run:
+            raise UsageError(
+                f"--out '{self.path}' is a directory that is not a composim run "
+                "(no manifest.json): refusing to replace it, even with --force"
+            )
         try:
             if self.path.exists():
                 shutil.rmtree(self.path)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class CrossingScenario:
@@ -38,7 +40,7 @@ class CrossingScenario:
     def overlaps(self, robot_x, obstacle_y):
         """Discrete collision test of the boxes at one instant (robot on y=0, obstacle on x=0)."""
         w = self.collision_half_width
-        return (abs(robot_x) <= w) & (abs(obstacle_y) <= w)
+        return (np.abs(robot_x) <= w) & (np.abs(obstacle_y) <= w)
 
 
 PAPER_SCENARIO = CrossingScenario()

@@ -173,7 +173,7 @@ def run_trial(
             break
     run.outcome = TrialOutcomes(
         collided=np.array([collided]),
-        swept_collided=np.array([swept or collided]),
+        swept_collided=np.array([swept]),
         first_collision_step=np.array([first], dtype=np.int32),
         stop_steps=np.array([stops], dtype=np.int32),
         steps=np.array([steps], dtype=np.int32),
