@@ -4,9 +4,10 @@
     .venv/bin/python benchmarks/bench_sweep.py --memory        # one condition of 10^7 trials
 
 Speed: the paper's 28 closed-loop conditions (7 rho x 4 interfaces) with 100,000 trials each
-run through `composim sweep` once per executor per round, the executors interleaved so that
-other load on a shared machine hits them alike; the best and the median of the rounds are
-reported with the ratios serial / processes (speed-up) and dask / processes (overhead).
+run through `composim sweep` once per executor per round, the executors interleaved (in an
+order that rotates each round) so that other load on a shared machine hits them alike; the
+best and the median of the rounds are reported with the ratios serial / processes
+(speed-up) and dask / processes (overhead).
 Every run's results.csv must be byte-identical. Times are end to end (process start, pool
 or cluster start, parts and results written).
 
@@ -91,7 +92,7 @@ def speed(args) -> None:
         times: dict[str, list[float]] = {e: [] for e in executors}
         reference = None
         for r in range(args.rounds):
-            for executor in executors:
+            for executor in executors[r % len(executors) :] + executors[: r % len(executors)]:
                 out = Path(tmp) / executor
                 seconds, _, _ = run_sweep(sweep, out, executor, args.workers)
                 times[executor].append(seconds)
@@ -146,7 +147,7 @@ def memory(args) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=100_000, help="trials per condition")
-    parser.add_argument("--rounds", type=int, default=3, help="runs of each executor")
+    parser.add_argument("--rounds", type=int, default=4, help="runs of each executor")
     parser.add_argument("--workers", type=int, default=2, help="workers of processes and dask")
     parser.add_argument("--skip-dask", action="store_true")
     parser.add_argument("--memory", action="store_true", help="peak memory, 10^7 trials")

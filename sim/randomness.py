@@ -85,7 +85,7 @@ class TrialDraws:
         sl = slice(self._offset, self._offset + n)
         self.obstacle_y0 = np.concatenate(y0)[sl] if y0 else np.empty(0)
         self.obstacle_speed = np.concatenate(v)[sl] if v else np.empty(0)
-        self._normals = np.empty((0, 2, n))
+        self._slabs: list[np.ndarray] = []  # (slab_steps, 2, n) each, in step order
 
     @property
     def n_trials(self) -> int:
@@ -93,10 +93,12 @@ class TrialDraws:
 
     def normals(self, step: int) -> np.ndarray:
         """Standard normals (z1, z2) of every trial at `step`, shape (2, n)."""
-        while step >= self._normals.shape[0]:
-            slab = np.concatenate(
-                [rng.standard_normal((self.slab_steps, 2, TRIAL_BLOCK)) for rng in self._rngs],
-                axis=2,
-            )[:, :, self._offset : self._offset + self.n_trials]
-            self._normals = np.concatenate([self._normals, slab], axis=0)
-        return self._normals[step]
+        slab, within = divmod(step, self.slab_steps)
+        while slab >= len(self._slabs):
+            self._slabs.append(
+                np.concatenate(
+                    [rng.standard_normal((self.slab_steps, 2, TRIAL_BLOCK)) for rng in self._rngs],
+                    axis=2,
+                )[:, :, self._offset : self._offset + self.n_trials]
+            )
+        return self._slabs[slab][within]
