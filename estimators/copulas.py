@@ -17,6 +17,8 @@ import numpy as np
 from scipy import optimize
 from scipy.special import log_ndtr, ndtr, ndtri, stdtr, stdtrit
 
+from estimators.dependence import correlated_sum_variance
+
 _EPS = 1e-15  # keeps uniforms strictly inside (0, 1)
 
 
@@ -267,9 +269,7 @@ class CopulaErrorLaw:
         return np.array([[self.sigma_p**2, cpv], [cpv, self.sigma_v**2]])
 
     def composed_variance(self, horizon):
-        h = np.asarray(horizon, dtype=float)
-        sp, sv = self.sigma_p, self.sigma_v
-        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
+        return correlated_sum_variance(self.sigma_p, self.sigma_v, self.rho, horizon)
 
     def standardised(self, z1, z2):
         """Unit-variance errors (before scaling by sigma) from standard normals."""

@@ -11,6 +11,27 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtri
 
+# Relative rounding of e_p + h e_v (two products and a sum, a few ulps each) [fraction]
+ROUNDING = 8.0 * np.finfo(float).eps
+
+
+def correlated_sum_variance(sigma_p, sigma_v, rho, horizon) -> np.ndarray:
+    """Var(e_p + h e_v) = sigma_p^2 + h^2 sigma_v^2 + 2 h rho sigma_p sigma_v [m^2].
+
+    At |rho| = 1 the law is degenerate at h = -rho sigma_p / sigma_v, where the sum cancels:
+    its rounding (a few ulps of sigma_p^2, of either sign) is set to exactly 0 whenever the
+    composed error e_h = (sigma_p + h rho sigma_v) z1 is itself within rounding of 0, as the
+    samples of such a law are (`sim.openloop.composed_samples`). A zero variance is what
+    makes the coverage of a degenerate law 1 and its NLL -inf, not a level set by noise.
+    """
+    h = np.asarray(horizon, dtype=float)
+    sp, sv = sigma_p, sigma_v
+    variance = np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * rho * sp * sv, 0.0)
+    if abs(rho) == 1.0:
+        residual = np.abs(sp + h * rho * sv)
+        variance = np.where(residual <= ROUNDING * (sp + np.abs(h) * sv), 0.0, variance)
+    return variance
+
 
 @dataclass(frozen=True)
 class GaussianErrorLaw:
@@ -45,9 +66,7 @@ class GaussianErrorLaw:
 
     def composed_variance(self, horizon: np.ndarray | float) -> np.ndarray:
         """True variance of e_h = e_p + h e_v at horizon h [s] (the paper's Eq. 3) [m^2]."""
-        h = np.asarray(horizon, dtype=float)
-        sp, sv = self.sigma_p, self.sigma_v
-        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
+        return correlated_sum_variance(self.sigma_p, self.sigma_v, self.rho, horizon)
 
     def from_standard_normals(
         self, z1: np.ndarray, z2: np.ndarray

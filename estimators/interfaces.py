@@ -17,6 +17,7 @@ from typing import ClassVar
 import numpy as np
 from scipy.special import ndtr, ndtri
 
+from estimators.dependence import correlated_sum_variance
 from estimators.modules import MarginalReport
 
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -248,10 +249,9 @@ class Oracle(Interface):
         self.rho = float(rho)
 
     def composed_variance(self, horizon):
-        h = np.asarray(horizon, dtype=float)
+        # |rho| = 1 cancels at h = -rho sigma_p / sigma_v: exactly 0 there, never negative
         sp, sv = self.reports.sigma_p, self.reports.sigma_v
-        # |rho| = 1 can cancel exactly (e.g. h = sigma_p / sigma_v): no negative rounding
-        return np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * self.rho * sp * sv, 0.0)
+        return correlated_sum_variance(sp, sv, self.rho, horizon)
 
     def assumed_covariance(self, horizon):
         sp, sv = self.reports.sigma_p, self.reports.sigma_v

@@ -362,7 +362,9 @@ def _first_line(message: str) -> str:
 
 def _csv_header(path: Path) -> list[str]:
     try:
-        with open(path, encoding="utf-8", newline="") as f:
+        # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first name,
+        # as for pyarrow, which reads the data
+        with open(path, encoding="utf-8-sig", newline="") as f:
             line = f.readline(1 << 20)
     except UnicodeDecodeError:
         raise UsageError(f"FILE: '{path}' is neither Parquet nor UTF-8 CSV") from None
@@ -928,8 +930,11 @@ def _analyse_group(label, key, e, sigma_rows, sources, config: AuditConfig, curv
     if config.bootstrap > 0:
         rng = generator(config.seed, Stream.BOOTSTRAP, key, 0)
         cz_b = bootstrap_covariances(z, config.bootstrap, rng)
-        sd_b = np.sqrt(np.einsum("bii->bi", cz_b))
-        r_b = cz_b / (sd_b[:, :, None] * sd_b[:, None, :])
+        # a resample of a short log can hold one value of a column (variance 0, or -1e-17
+        # of rounding): its correlation is undefined (NaN), which the percentiles skip
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sd_b = np.sqrt(np.einsum("bii->bi", cz_b))
+            r_b = cz_b / (sd_b[:, :, None] * sd_b[:, None, :])
         boot_lo, boot_hi = _percentiles(r_b)
         boot = {"cov": cz_b, "sd": sd_b, "lo": boot_lo, "hi": boot_hi}
     ends = [np.abs(fisher_lo), np.abs(fisher_hi)]

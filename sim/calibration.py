@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.dependence import make_error_law
+from estimators.dependence import ROUNDING, make_error_law
 from estimators.interfaces import sample_covariance
 from sim import metrics
 from sim.randomness import Stream, generator
@@ -64,6 +64,9 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
         calibration = np.stack([e_p, e_v], axis=-1)  # (reps, n_max, 2)
         t_p, t_v = law.from_standard_normals(test_z[0], test_z[1])
         abs_test = np.abs(t_p + h * t_v)  # (reps, test_samples)
+        # a degenerate law (|rho| = 1 at h = -rho sigma_p / sigma_v) has e_h = 0 exactly: set
+        # the sum's rounding back to 0, as sim.openloop does (else coverage is a coin flip)
+        abs_test[abs_test <= ROUNDING * (np.abs(t_p) + np.abs(h * t_v))] = 0.0
         for n_cal in config.n_cal:
             c = sample_covariance(calibration[:, :n_cal])
             std = np.sqrt(np.maximum(c[:, 0, 0] + h * h * c[:, 1, 1] + 2.0 * h * c[:, 0, 1], 0.0))

@@ -286,9 +286,10 @@ CALIBRATION_COLUMNS: list[Column] = [
     ("n_cal", lambda r: r["n_cal"]),
     ("reps", lambda r: r["reps"]),
     ("within tol", lambda r: percent(r["fraction_within_tolerance"])),
-    ("analytic 5%", lambda r: percent(r["analytic_coverage_quantiles"]["0.05"])),
-    ("analytic 50%", lambda r: percent(r["analytic_coverage_quantiles"]["0.5"])),
-    ("analytic 95%", lambda r: percent(r["analytic_coverage_quantiles"]["0.95"])),
+    # null for a non-Gaussian law, where Eq. 5 does not hold
+    ("analytic 5%", lambda r: _maybe(percent, r["analytic_coverage_quantiles"]["0.05"])),
+    ("analytic 50%", lambda r: _maybe(percent, r["analytic_coverage_quantiles"]["0.5"])),
+    ("analytic 95%", lambda r: _maybe(percent, r["analytic_coverage_quantiles"]["0.95"])),
     ("test 5%", lambda r: percent(r["test_coverage_quantiles"]["0.05"])),
     ("test 50%", lambda r: percent(r["test_coverage_quantiles"]["0.5"])),
     ("test 95%", lambda r: percent(r["test_coverage_quantiles"]["0.95"])),
@@ -889,6 +890,35 @@ def _version() -> str:
     return __version__
 
 
+PATH_OPTIONS = {"out": "--out", "rrd": "--rrd", "example": "--example", "file": "FILE"}
+
+
+def _check_paths(args) -> None:
+    """Refuse a path that is not UTF-8 (undecodable bytes in argv): Arrow and Rerun cannot
+    open it, and it would fail after the work instead of before it."""
+    for key, option in PATH_OPTIONS.items():
+        value = getattr(args, key, None)
+        if value is None:
+            continue
+        try:
+            str(value).encode("utf-8")
+        except UnicodeEncodeError:
+            shown = str(value).encode("utf-8", "backslashreplace").decode("ascii", "replace")
+            raise UsageError(f"{option}: '{shown}' is not a UTF-8 path") from None
+
+
+def _one_line(message: str) -> str:
+    """The message with line breaks and other control characters escaped (a value quoted in
+    it may hold them: `--rho=$'1\\n2'`, a name in a sweep file), so it stays one line."""
+    import re
+
+    return re.sub(
+        r"[\x00-\x1f\x7f-\x9f\u2028\u2029]",
+        lambda m: m.group().encode("unicode_escape").decode("ascii"),
+        message,
+    )
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised like Ctrl-C so that the same clean-up runs (exit status 143).
 
@@ -925,9 +955,10 @@ def _main(argv: list[str] | None) -> int:
         if args.command is None:
             parser.print_help(sys.stderr)
             return 2
+        _check_paths(args)
         return args.func(args)
     except UsageError as exc:
-        print(f"composim: error: {exc}", file=sys.stderr)
+        print(f"composim: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         if isinstance(exc, Terminated):

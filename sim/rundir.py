@@ -97,6 +97,36 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
+def member_path(root: Path, name: str) -> Path:
+    """`root / name` for a file of a run directory, refusing a name that leads outside it.
+
+    File names come from code, but also back from a manifest or a results document, which
+    anyone may have edited: an absolute path, a '..' part, a backslash or NUL, or a symbolic
+    link inside the directory that leads out of it is refused.
+
+    Raises:
+        UsageError: the name does not stay inside `root`.
+    """
+    text = str(name)
+    parts = Path(text).parts
+    bad = (
+        not text
+        or "\x00" in text
+        or "\\" in text
+        or Path(text).is_absolute()
+        or not parts
+        or any(part in ("..", "") for part in parts)
+    )
+    root = Path(root)
+    path = root / text
+    if not bad:
+        real_root = os.path.realpath(root)
+        bad = os.path.commonpath([real_root, os.path.realpath(path)]) != real_root
+    if bad:
+        raise UsageError(f"'{text}' is not a file name inside the run directory '{root}'")
+    return path
+
+
 def check_new_output(path: Path, force: bool, what: str = "run directory") -> None:
     """Refuse to overwrite an existing output unless --force is given."""
     if path.exists() and not force:
@@ -146,13 +176,14 @@ class RunDirectory:
         atomic_write_text(self.path / MANIFEST, json.dumps(self.manifest, indent=2) + "\n")
 
     def file(self, name: str) -> Path:
-        """Path of a file inside the run directory (parents created)."""
-        p = self.path / name
+        """Path of a file inside the run directory (parents created; never outside it)."""
+        p = member_path(self.path, name)
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
 
     def add(self, name: str) -> None:
         """Register a file written into the directory by other code (e.g. a recording)."""
+        member_path(self.path, name)
         if name not in self.files:
             self.files.append(name)
 
@@ -190,7 +221,7 @@ class RunDirectory:
 
     def finish(self) -> None:
         """Hash every file and mark the run complete."""
-        self.manifest["files"] = {n: sha256(self.path / n) for n in self.files}
+        self.manifest["files"] = {n: sha256(member_path(self.path, n)) for n in self.files}
         self.manifest["end_time"] = _now()
         self.manifest["status"] = "complete"
         self._write_manifest()
