@@ -97,6 +97,38 @@ def deploy_conditions(
     return deployed
 
 
+def run_world_chunk(
+    draws: TrialDraws,
+    law,
+    interface: Interface,
+    controller: CrossingController,
+    scenario: CrossingScenario,
+    temporal: TemporalDependence = INDEPENDENT_IN_TIME,
+) -> TrialOutcomes:
+    """`run_chunk` one trial at a time in the pymunk world (the reference engine)."""
+    from sim.world import run_trial  # pymunk is only needed by this engine
+
+    outcomes = []
+    for j in range(draws.n_trials):
+
+        def normals(k, j=j):
+            z = draws.normals(k)
+            return z[0, j], z[1, j]
+
+        run = run_trial(
+            draws.obstacle_y0[j],
+            draws.obstacle_speed[j],
+            normals,
+            law,
+            interface,
+            controller,
+            scenario,
+            temporal,
+        )
+        outcomes.append(run.outcome)
+    return TrialOutcomes.concatenate(outcomes)
+
+
 def run_batch(
     conditions: Sequence[Condition],
     trials: int,
@@ -113,11 +145,13 @@ def run_batch(
     marginals: str = "gaussian",
     dependence: str = "gaussian",
     temporal_phi: float = 0.0,
+    engine: Callable[..., TrialOutcomes] = run_chunk,
 ) -> list[TrialOutcomes]:
     """Run trials [first_trial, first_trial + trials) under every condition.
 
     Returns one TrialOutcomes per condition, in the order given. The result does not
-    depend on `chunk_trials`.
+    depend on `chunk_trials`. `engine` runs one chunk under one condition: the vectorised
+    `run_chunk` or the pymunk world's `run_world_chunk`.
     """
     if chunk_trials < 1:
         raise ValueError("chunk_trials must be at least 1")
@@ -130,57 +164,16 @@ def run_batch(
     for start in range(first_trial, stop, chunk_trials):
         draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
         for i, (law, interface, controller) in enumerate(deployed):
-            parts[i].append(run_chunk(draws, law, interface, controller, scenario, temporal))
+            parts[i].append(engine(draws, law, interface, controller, scenario, temporal))
         if on_chunk is not None:
             on_chunk(draws.n_trials)
     return [TrialOutcomes.concatenate(p) for p in parts]
 
 
-def run_world_batch(
-    conditions: Sequence[Condition],
-    trials: int,
-    *,
-    seed: int,
-    sigma_p: float,
-    sigma_v: float,
-    radius: float,
-    n_cal: int,
-    scenario: CrossingScenario,
-    first_trial: int = 0,
-    on_chunk: Callable[[int], None] | None = None,
-    marginals: str = "gaussian",
-    dependence: str = "gaussian",
-    temporal_phi: float = 0.0,
-) -> list[TrialOutcomes]:
-    """The same batch as `run_batch`, one trial at a time in the pymunk world (reference)."""
-    from sim.world import run_trial  # pymunk is only needed by this engine
+def run_world_batch(conditions: Sequence[Condition], trials: int, **kwargs) -> list[TrialOutcomes]:
+    """The same batch as `run_batch`, one trial at a time in the pymunk world (reference).
 
-    deployed = deploy_conditions(
-        conditions, seed, sigma_p, sigma_v, radius, n_cal, scenario, marginals, dependence
-    )
-    temporal = TemporalDependence(temporal_phi)
-    parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
-    stop = first_trial + trials
-    for start in range(first_trial, stop, TRIAL_BLOCK):
-        draws = TrialDraws(seed, start, min(start + TRIAL_BLOCK, stop), scenario)
-        for j in range(draws.n_trials):
-
-            def normals(k, j=j, draws=draws):
-                z = draws.normals(k)
-                return z[0, j], z[1, j]
-
-            for i, (law, interface, controller) in enumerate(deployed):
-                run = run_trial(
-                    draws.obstacle_y0[j],
-                    draws.obstacle_speed[j],
-                    normals,
-                    law,
-                    interface,
-                    controller,
-                    scenario,
-                    temporal,
-                )
-                parts[i].append(run.outcome)
-        if on_chunk is not None:
-            on_chunk(draws.n_trials)
-    return [TrialOutcomes.concatenate(p) for p in parts]
+    Takes `run_batch`'s keyword arguments (its chunk size defaults to one block).
+    """
+    kwargs.setdefault("chunk_trials", TRIAL_BLOCK)
+    return run_batch(conditions, trials, engine=run_world_chunk, **kwargs)
