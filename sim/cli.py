@@ -760,6 +760,26 @@ def _write_summaries(run, rows, columns, extra: str = "") -> None:
 # ----------------------------------------------------------------------------- parser
 
 
+def _add_interfaces(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--interface",
+        default=",".join(PAPER_INTERFACES),
+        help="interfaces: " + ", ".join(INTERFACES),
+    )
+
+
+def _add_n_cal(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
+    )
+
+
+def _add_max_steps(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--max-steps", default=str(PAPER_SCENARIO.max_steps), help="steps before a timeout"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="composim", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"composim {_version()}")
@@ -767,17 +787,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("openloop", help="open-loop calibration of the interfaces (paper Sec. IV-A)")
     p.add_argument("--rho", default=PAPER_RHO, help="error correlations (default %(default)s)")
-    p.add_argument(
-        "--interface",
-        default=",".join(PAPER_INTERFACES),
-        help="interfaces: " + ", ".join(INTERFACES),
-    )
+    _add_interfaces(p)
     _add_model(p)
     p.add_argument("--horizon", default="3.0", help="prediction horizons h [s] (default 3.0)")
     p.add_argument("--samples", default="300000", help="held-out samples (default 300000)")
-    p.add_argument(
-        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
-    )
+    _add_n_cal(p)
     p.add_argument("--levels", default="0.5,0.8,0.9,0.95", help="nominal coverage levels")
     p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
     p.add_argument("--rrd", help="write the statistics as a Rerun recording")
@@ -797,21 +811,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("closedloop", help="closed-loop crossing trials (paper Sec. IV-B)")
     p.add_argument("--rho", default=PAPER_RHO, help="error correlations (default %(default)s)")
-    p.add_argument(
-        "--interface",
-        default=",".join(PAPER_INTERFACES),
-        help="interfaces: " + ", ".join(INTERFACES),
-    )
+    _add_interfaces(p)
     p.add_argument("--alpha", default="0.05", help="risk thresholds (default 0.05)")
     p.add_argument("--trials", default="30000", help="matched trials per condition (default 30000)")
     p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
     p.add_argument("--engine", default="batch", help="batch | pymunk (default batch)")
-    p.add_argument(
-        "--max-steps", default=str(PAPER_SCENARIO.max_steps), help="steps before a timeout"
-    )
-    p.add_argument(
-        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
-    )
+    _add_max_steps(p)
+    _add_n_cal(p)
     p.add_argument("--chunk-trials", default="32768", help="trials per chunk (memory bound)")
     p.add_argument("--rrd", help="write the batch statistics as a Rerun recording")
     p.add_argument("--record-collisions", default="0", help="record the first N collided trials")
@@ -826,12 +832,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", default="30000", help="batch size the index belongs to")
     p.add_argument("--alpha", default="0.05", help="risk threshold (default 0.05)")
     p.add_argument("--radius", default="0.50", help="conflict radius [m] (default 0.50)")
-    p.add_argument(
-        "--max-steps", default=str(PAPER_SCENARIO.max_steps), help="steps before a timeout"
-    )
-    p.add_argument(
-        "--n-cal", default="1000", help="calibration samples of empirical (default 1000)"
-    )
+    _add_max_steps(p)
+    _add_n_cal(p)
     p.add_argument("--rrd", help="write the trial as a Rerun recording")
     p.add_argument("--force", action="store_true", help="replace an existing recording")
     _add_model(p, temporal=True)

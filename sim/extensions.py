@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import betaincinv, ndtr
+from scipy.special import betaincinv
 
 from estimators import MarginalReport
 from estimators.dependence import GaussianErrorLaw
@@ -125,18 +125,14 @@ def coverage_map(config: ExtensionsConfig, level: float = 0.95) -> list[dict]:
     """
     reports = MarginalReport(config.sigma_p, config.sigma_v)
     names = ("independence", "robust", *(f"budget:{b:g}" for b in BUDGET_BOUNDS[1:-1]))
-    z = metrics.central_quantile(level)
     h = np.asarray(config.map_horizons, dtype=float)
     rows = []
     for rho in config.map_rho:
         law = GaussianErrorLaw(config.sigma_p, config.sigma_v, rho)
-        s_true = np.sqrt(np.maximum(law.composed_variance(h), 0.0))
+        s_true = np.sqrt(law.composed_variance(h))
         for name in names:
             s_i = np.sqrt(make_interface(name, reports, Evidence()).composed_variance(h))
-            with np.errstate(divide="ignore"):
-                cov = np.where(
-                    s_true > 0, 2.0 * ndtr(z * s_i / np.where(s_true > 0, s_true, 1)) - 1, 1.0
-                )
+            cov = metrics.analytic_coverage(s_i, s_true, level)
             rows.extend(
                 {"interface": name, "rho": rho, "horizon": float(hk), "coverage": float(c)}
                 for hk, c in zip(h, cov, strict=True)
@@ -148,27 +144,15 @@ def budget_guarantee(config: ExtensionsConfig, level: float = 0.95) -> list[dict
     """Coverage of budget:RB against the true rho at the paper's horizon, with the check
     that it is at least nominal exactly when the declared bound covers rho (h rho <= |h| RB)."""
     reports = MarginalReport(config.sigma_p, config.sigma_v)
-    z = metrics.central_quantile(level)
     h = config.horizon
     rows = []
     for bound in BUDGET_BOUNDS:
-        s_i = float(
-            np.sqrt(make_interface(f"budget:{bound:g}", reports, Evidence()).composed_variance(h))
-        )
+        interface = make_interface(f"budget:{bound:g}", reports, Evidence())
+        s_i = float(np.sqrt(interface.composed_variance(h)))
         for rho in config.map_rho:
-            s_true = float(
-                np.sqrt(
-                    max(
-                        float(
-                            GaussianErrorLaw(config.sigma_p, config.sigma_v, rho).composed_variance(
-                                h
-                            )
-                        ),
-                        0.0,
-                    )
-                )
-            )
-            cov = 1.0 if s_true == 0 else float(2.0 * ndtr(z * s_i / s_true) - 1.0)
+            law = GaussianErrorLaw(config.sigma_p, config.sigma_v, rho)
+            s_true = float(np.sqrt(law.composed_variance(h)))
+            cov = float(metrics.analytic_coverage(s_i, s_true, level))
             covered = h * rho <= abs(h) * bound
             rows.append(
                 {

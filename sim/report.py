@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from sim.metrics import binomial_se
 from sim.output import to_csv
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
@@ -131,10 +132,6 @@ class Results:
     def stops(self, suite, rho, interface, alpha=None) -> tuple[float, float]:
         row = self.closed(suite, rho, interface, alpha)
         return row["mean_stop_steps"], row["mean_stop_steps_se"]
-
-
-def binomial_se(p: float, n: int) -> float:
-    return math.sqrt(max(p * (1.0 - p), 0.0) / n) if n else float("nan")
 
 
 # ----------------------------------------------------------------------------- tables
