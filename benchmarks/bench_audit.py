@@ -26,7 +26,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from sim import audit
-from sim.randomness import Stream, generator
+from sim.model.randomness import Stream, generator
 
 
 def synthetic_log(rows: int, seed: int = 1) -> pa.Table:

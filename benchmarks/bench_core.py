@@ -19,11 +19,11 @@ import time
 import numpy as np
 
 from estimators.dependence import make_error_law
-from sim.batch import run_batch, run_world_batch
-from sim.calibration import CalibrationStudyConfig, run_calibration_study
-from sim.composition import Condition
-from sim.openloop import OpenLoopConfig, run_openloop
-from sim.scenario import PAPER_SCENARIO
+from sim.engines.batch import run_batch, run_world_batch
+from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
+from sim.experiments.openloop import OpenLoopConfig, run_openloop
+from sim.model.deployment import Condition
+from sim.model.scenario import PAPER_SCENARIO
 
 KW = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
 RHO = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
@@ -42,9 +42,9 @@ def best_of(fn, repeat: int = 3) -> float:
 def peak_memory_mb(trials: int) -> float:
     code = (
         "import resource\n"
-        "from sim.batch import run_batch\n"
-        "from sim.composition import Condition\n"
-        "from sim.scenario import PAPER_SCENARIO\n"
+        "from sim.engines.batch import run_batch\n"
+        "from sim.model.deployment import Condition\n"
+        "from sim.model.scenario import PAPER_SCENARIO\n"
         f"run_batch([Condition(0.9, 'oracle', 0.05)], {trials}, seed=1, sigma_p=0.3, sigma_v=0.2,"
         " radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"

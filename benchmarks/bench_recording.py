@@ -5,7 +5,7 @@
 Measures, on this machine:
   1. `composim trial --rho 0.9 --interface all --index 40` with and without --rrd, end to
      end in fresh processes (median of interleaved runs); target: --rrd adds < 0.3 s;
-  2. the parts of that difference: importing viz.trial_recording (i.e. rerun) in a
+  2. the parts of that difference: importing viz.recordings.trial (i.e. rerun) in a
      process that already imported sim, and record_trial itself (in-process median);
   3. record_failures for 30 collided trials of a closed-loop batch (rho 0.9, the paper's
      interfaces); target: < 10 s;
@@ -60,21 +60,22 @@ def bench_cli(repeats: int, tmp: Path) -> None:
 
 def bench_import(repeats: int) -> None:
     code = (
-        "import time, sim.cli, sim.trial, sim.closedloop; t = time.perf_counter(); "
-        "import viz.trial_recording; print(time.perf_counter() - t)"
+        "import time, sim.cli, sim.experiments.trial, sim.experiments.closedloop; "
+        "t = time.perf_counter(); "
+        "import viz.recordings.trial; print(time.perf_counter() - t)"
     )
     times = [
         float(subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                              text=True, check=True).stdout)
         for _ in range(repeats)
     ]  # fmt: skip
-    print(f"import viz.trial_recording (rerun) after sim: {statistics.median(times):.3f} s")
+    print(f"import viz.recordings.trial (rerun) after sim: {statistics.median(times):.3f} s")
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
 
 
 def _replay(interfaces, index=40):
-    from sim.scenario import PAPER_SCENARIO
-    from sim.trial import replay_trial
+    from sim.experiments.trial import replay_trial
+    from sim.model.scenario import PAPER_SCENARIO
 
     return replay_trial(
         index,
@@ -92,7 +93,7 @@ def _replay(interfaces, index=40):
 
 def bench_record_trial(repeats: int, tmp: Path) -> None:
     from estimators.interfaces import PAPER_INTERFACES
-    from viz.trial_recording import record_trial
+    from viz.recordings.trial import record_trial
 
     replay = _replay(PAPER_INTERFACES)
     record_trial(tmp / "warm.rrd", replay)
@@ -105,9 +106,9 @@ def bench_record_trial(repeats: int, tmp: Path) -> None:
 
 
 def bench_failures(tmp: Path, n: int = 30) -> None:
-    from sim.closedloop import ClosedLoopConfig, run_closedloop
-    from sim.rundir import RunDirectory
-    from viz.trial_recording import record_failures
+    from sim.experiments.closedloop import ClosedLoopConfig, run_closedloop
+    from sim.io.rundir import RunDirectory
+    from viz.recordings.trial import record_failures
 
     config = ClosedLoopConfig(rho=(0.9,), trials=30_000)
     result = run_closedloop(config)
@@ -125,7 +126,7 @@ def _status(key: str) -> int:
 
 
 def bench_many(tmp: Path, count: int = 200) -> None:
-    from viz.trial_recording import record_trial
+    from viz.recordings.trial import record_trial
 
     replay = _replay(["independence"])
     record_trial(tmp / "m.rrd", replay)

@@ -21,7 +21,7 @@ def correlated_sum_variance(sigma_p, sigma_v, rho, horizon) -> np.ndarray:
     At |rho| = 1 the law is degenerate at h = -rho sigma_p / sigma_v, where the sum cancels:
     its rounding (a few ulps of sigma_p^2, of either sign) is set to exactly 0 whenever the
     composed error e_h = (sigma_p + h rho sigma_v) z1 is itself within rounding of 0, as the
-    samples of such a law are (`sim.openloop.composed_samples`). A zero variance is what
+    samples of such a law are (`sim.experiments.openloop.composed_samples`). A zero variance is what
     makes the coverage of a degenerate law 1 and its NLL -inf, not a level set by noise.
     """
     h = np.asarray(horizon, dtype=float)

@@ -1,12 +1,21 @@
-"""Parsing and checking of command-line values: one clear message per bad input."""
+"""Options declared once: name, type, default, valid range and help, read by every front end.
+
+Each experiment states its parameters as a table of `Option`s. The command line builds its
+parser from the table, the sweep-file checker takes its keys, kinds and defaults from it,
+and the experiment's config builder reads the values it parses. A bad value is refused with
+one line naming the option (`UsageError`).
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
+from sim.errors import UsageError
 
-class UsageError(Exception):
-    """Bad input from the user: reported as one line and exit status 2."""
+# How a sweep file spells a value of each kind.
+NUMBER, INTEGER, NAME, LEVELS = "number", "integer", "name", "levels"
 
 
 def _number(option: str, text: str, kind=float):
@@ -72,3 +81,104 @@ def name_list(option, text, parse):
         dup = next(n for n in names if names.count(n) > 1)
         raise UsageError(f"{option}: '{dup}' is listed more than once")
     return tuple(names)
+
+
+@dataclass(frozen=True)
+class Option:
+    """One parameter of an experiment, as every front end sees it.
+
+    Attributes:
+        key: The name in configs and sweep files (``sigma_p``); the command line writes it
+            ``--sigma-p``.
+        default: The default as the command line spells it.
+        help: One line for ``--help``.
+        kind: float, int or str (a name checked by `parse`).
+        many: A comma-separated list on the command line (a sweep gives one value per grid
+            point unless `levels`).
+        levels: A list of levels kept as written (``0.5,0.95``); a sweep sets it as a whole.
+        lo, hi, lo_open, hi_open: The valid range of a number.
+        parse: For names: text -> canonical name, raising ValueError when invalid.
+        field: The config attribute holding the resolved value (default: `key`).
+        sweep: Whether a sweep file may set it (False for how a run is done, not what).
+    """
+
+    key: str
+    default: str
+    help: str
+    kind: type = float
+    many: bool = False
+    levels: bool = False
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    parse: Callable[[str], object] | None = None
+    field: str | None = None
+    sweep: bool = True
+
+    @property
+    def flag(self) -> str:
+        """The command-line spelling, ``--sigma-p``."""
+        return "--" + self.key.replace("_", "-")
+
+    @property
+    def sweep_kind(self) -> str:
+        """How a sweep file gives one value: number, integer, name or levels."""
+        if self.levels:
+            return LEVELS
+        return {float: NUMBER, int: INTEGER, str: NAME}[self.kind]
+
+    @property
+    def condition(self) -> bool:
+        """A list on the command line that a sweep varies one value per grid point."""
+        return self.many and not self.levels
+
+    @property
+    def attribute(self) -> str:
+        return self.field or self.key
+
+    def read(self, text: str):
+        """The checked value of `text`: a number, a name, or a tuple of them when `many`.
+
+        Levels are returned as their spellings (tuple of str), as results key them.
+
+        Raises:
+            UsageError: one line naming the option.
+        """
+        rng = dict(lo=self.lo, hi=self.hi, lo_open=self.lo_open, hi_open=self.hi_open)
+        if self.kind is str:
+            if self.many:
+                return name_list(self.flag, text, self.parse)
+            try:
+                return self.parse(str(text).strip()) if self.parse else str(text).strip()
+            except ValueError as exc:
+                raise UsageError(f"{self.flag}: {exc}") from None
+        if self.levels:
+            return number_list(self.flag, text, kind=self.kind, **rng)[1]
+        if self.many:
+            return number_list(self.flag, text, kind=self.kind, **rng)[0]
+        return number(self.flag, text, kind=self.kind, **rng)
+
+    @property
+    def value(self):
+        """The parsed default (for dataclass defaults: one source for every default)."""
+        return self.read(self.default)
+
+    def with_default(self, default: str, help: str | None = None) -> Option:
+        """The same option with another default (and help), for one command."""
+        from dataclasses import replace
+
+        return replace(self, default=default, help=self.help if help is None else help)
+
+
+OptionTable = Sequence[Option]
+
+
+def read_all(table: OptionTable, texts: Mapping[str, str]) -> dict[str, object]:
+    """Parse every option of `table` from its text (its default when absent), in table order."""
+    return {o.key: o.read(texts.get(o.key, o.default)) for o in table}
+
+
+def defaults(table: OptionTable) -> dict[str, str]:
+    """The default text of every option of `table`."""
+    return {o.key: o.default for o in table}

@@ -17,8 +17,8 @@ from scipy import stats
 from estimators.interfaces import Budget, Independence, Oracle, Robust
 from estimators.modules import MarginalReport
 from sim import audit
-from sim.calibration import CalibrationStudyConfig, run_calibration_study
-from sim.output import to_json
+from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
+from sim.io.formats import to_json
 
 REPS = 200
 Z95 = stats.norm.ppf(0.975)

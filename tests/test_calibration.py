@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sim.calibration import CalibrationStudyConfig, run_calibration_study
+from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 
 N_SE = 4.0
 P_4SIGMA = 2 * stats.norm.sf(N_SE)

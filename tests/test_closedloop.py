@@ -14,11 +14,11 @@ import pytest
 
 from estimators import GaussianErrorLaw, GaussianPrediction
 from planners import CrossingController, conflict_risk, time_to_crossing
-from sim.batch import run_batch, run_world_batch
-from sim.composition import Condition, deploy_interface
-from sim.outcomes import FIELDS, NO_COLLISION, TrialOutcomes, aggregate
-from sim.randomness import TRIAL_BLOCK, TrialDraws
-from sim.scenario import PAPER_SCENARIO
+from sim.engines.batch import run_batch, run_world_batch
+from sim.model.deployment import Condition, deploy_interface
+from sim.model.outcomes import FIELDS, NO_COLLISION, TrialOutcomes, aggregate
+from sim.model.randomness import TRIAL_BLOCK, TrialDraws
+from sim.model.scenario import PAPER_SCENARIO
 
 ALL = ("independence", "empirical", "oracle", "robust", "budget:0.5")
 MODEL = dict(sigma_p=0.30, sigma_v=0.20, radius=0.50, n_cal=1000)

@@ -22,7 +22,7 @@ from estimators import (
     parse_interface_name,
 )
 from estimators.interfaces import sample_covariance
-from sim.composition import calibration_errors, deploy_interface
+from sim.model.deployment import calibration_errors, deploy_interface
 
 N_SE = 4.0  # tolerance of every statistical check [Monte Carlo standard errors]
 

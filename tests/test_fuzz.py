@@ -23,8 +23,8 @@ from hypothesis import strategies as st
 from estimators.interfaces import canonical_interface_name
 from sim import options as opt
 from sim.cli import main
-from sim.options import UsageError
-from sim.sweep import EXPERIMENTS, PARAMETERS, load_sweep
+from sim.errors import UsageError
+from sim.parallel.sweep import EXPERIMENTS, PARAMETERS, load_sweep
 
 FUZZ = settings(
     derandomize=True,

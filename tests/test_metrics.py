@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sim import metrics
+from sim.stats import metrics
 
 N_SE = 4.0  # tolerance of every statistical check [Monte Carlo standard errors]
 

@@ -12,8 +12,8 @@ import pytest
 from scipy import integrate, stats
 
 from estimators import GaussianErrorLaw
-from sim.composition import calibration_errors
-from sim.openloop import OpenLoopConfig, run_openloop
+from sim.experiments.openloop import OpenLoopConfig, run_openloop
+from sim.model.deployment import calibration_errors
 
 N_SE = 4.0
 P_4SIGMA = 2 * stats.norm.sf(N_SE)  # two-sided tail probability of 4 standard errors

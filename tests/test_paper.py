@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from sim import metrics, report
-from sim.paper import (
+from sim import report
+from sim.experiments.paper import (
     Drawing,
     PaperConfig,
     StageLog,
@@ -31,8 +31,9 @@ from sim.paper import (
     openloop_details,
     run_paper,
 )
+from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
-from sim.rundir import RunDirectory
+from sim.stats import metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLES = (
@@ -46,8 +47,8 @@ TABLES = (
 REPORTS = ("report.md", "summary.md", "summary.csv")
 FIGURES = ("figure1.png", "figure2.png", "reliability.png")
 STAGES = ("openloop", "calibration", "analytic", "closedloop", "sensitivity", "trials")
-HAS_TRIAL_RECORDING = importlib.util.find_spec("viz.trial_recording") is not None
-HAS_BATCH_RECORDING = importlib.util.find_spec("viz.batch_recording") is not None
+HAS_TRIAL_RECORDING = importlib.util.find_spec("viz.recordings.trial") is not None
+HAS_BATCH_RECORDING = importlib.util.find_spec("viz.recordings.batch") is not None
 
 
 def _composim(*args, timeout=300):
@@ -84,7 +85,7 @@ def perturbed_numbers():
 @pytest.fixture(scope="module")
 def inline_run(tmp_path_factory, perturbed_numbers):
     """The quick run again, in this process, one worker, with perturbed paper numbers."""
-    from viz.figures import render_figures
+    from viz.figures.paper import render_figures
 
     out = tmp_path_factory.mktemp("paper") / "inline"
     config = PaperConfig.protocol(quick=True)
@@ -121,11 +122,11 @@ def test_quick_run_writes_every_file(quick_run):
         trials = {n for n in recordings if "/trial_" in n}
         assert len(trials) == 2, recordings
     else:
-        assert "viz.trial_recording does not exist yet" in stderr
+        assert "viz.recordings.trial does not exist yet" in stderr
     if HAS_BATCH_RECORDING:
         assert {"recordings/closedloop.rrd", "recordings/openloop.rrd"} <= recordings
     else:
-        assert "viz.batch_recording does not exist yet" in stderr
+        assert "viz.recordings.batch does not exist yet" in stderr
 
 
 def test_progress_lines_and_summary(quick_run):
@@ -168,7 +169,7 @@ def test_quick_is_labelled_in_every_output(quick_run):
     results = load_results(out)
     assert results["protocol"] == "quick"
     assert {r["protocol"] for r in report.table1_rows(results)} == {"quick"}
-    from viz import figures
+    from viz.figures import paper as figures
 
     for name, draw in figures.FIGURES.items():
         fig = draw(results)
@@ -236,7 +237,7 @@ def test_only_report_opens_the_paper_numbers():
         for path in (ROOT / package).rglob("*.py"):
             if "paper_numbers" in path.read_text(encoding="utf-8"):
                 mentions.append(path.relative_to(ROOT).as_posix())
-    assert mentions == ["sim/report.py"]
+    assert mentions == ["sim/report/__init__.py"]
 
 
 def test_verdict_agrees_inside_and_differs_outside():
@@ -334,7 +335,7 @@ def test_openloop_rows_agree_with_the_closed_forms(quick_run):
 
 
 def test_openloop_details_reproduce_the_rows_bit_for_bit():
-    from sim.openloop import OpenLoopSamples, run_openloop
+    from sim.experiments.openloop import OpenLoopSamples, run_openloop
 
     config = replace(PaperConfig.protocol(quick=True).openloop(), samples=4000, rho=(-0.9, 0.3))
     rows = run_openloop(config)
@@ -395,7 +396,7 @@ def test_instructive_trials_follow_their_rules(quick_run):
 
 def test_sim_paper_imports_neither_viz_nor_matplotlib():
     code = (
-        "import sys, sim.paper, sim.report; "
+        "import sys, sim.experiments.paper, sim.report; "
         "bad = [m for m in sys.modules if m.split('.')[0] in ('viz', 'matplotlib', 'rerun')]; "
         "assert not bad, bad"
     )

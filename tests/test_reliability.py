@@ -41,14 +41,14 @@ import pytest
 
 from estimators.interfaces import PAPER_INTERFACES
 from sim.cli import main
-from sim.closedloop import ClosedLoopConfig, run_closedloop
-from sim.composition import calibration_errors
-from sim.metrics import central_quantile
-from sim.openloop import OpenLoopConfig, run_openloop
-from sim.options import UsageError
-from sim.output import to_json
-from sim.rundir import RunDirectory, member_path
-from sim.scenario import PAPER_SCENARIO
+from sim.errors import UsageError
+from sim.experiments.closedloop import ClosedLoopConfig, run_closedloop
+from sim.experiments.openloop import OpenLoopConfig, run_openloop
+from sim.io.formats import to_json
+from sim.io.rundir import RunDirectory, member_path
+from sim.model.deployment import calibration_errors
+from sim.model.scenario import PAPER_SCENARIO
+from sim.stats.metrics import central_quantile
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sim", "estimators", "planners", "viz")
@@ -576,12 +576,12 @@ def test_bad_input_in_a_real_process(cli_many, tmp_path):
 
 def test_out_of_memory_is_one_line(capsys, monkeypatch):
     """A size the machine cannot hold ends with one line, not a traceback."""
-    import sim.openloop
+    import sim.experiments.openloop
 
     def no_memory(config):
         raise MemoryError
 
-    monkeypatch.setattr(sim.openloop, "run_openloop", no_memory)
+    monkeypatch.setattr(sim.experiments.openloop, "run_openloop", no_memory)
     status, out, err = run_main(capsys, "openloop", "--samples=100")
     assert_one_error_line(status, out, err)
     assert "out of memory" in err
@@ -990,7 +990,7 @@ def test_extreme_sigma_ratios_follow_the_closed_forms(rho, sigma_p, sigma_v):
 
 
 def _closedloop(**kw) -> dict:
-    from sim.closedloop import closedloop_document
+    from sim.experiments.closedloop import closedloop_document
 
     config = ClosedLoopConfig(**{"trials": 300, "interfaces": ALL_INTERFACES, **kw})
     document = closedloop_document(config, run_closedloop(config))
@@ -1036,7 +1036,7 @@ def test_radius_larger_than_the_world_times_out():
 def test_engines_agree_on_degenerate_laws(rho):
     """The pymunk world and the batch engine agree bit for bit at |rho| = 1 (where the
     oracle's variance reaches exactly 0 at tau = sigma_p / sigma_v)."""
-    from sim.outcomes import FIELDS
+    from sim.model.outcomes import FIELDS
 
     kw = dict(rho=(rho,), interfaces=("oracle", "empirical"), alpha=(0.05, 1 - 1e-9), trials=24)
     batch = run_closedloop(ClosedLoopConfig(engine="batch", **kw))
@@ -1049,7 +1049,7 @@ def test_engines_agree_on_degenerate_laws(rho):
 def test_degenerate_calibration_study_covers_exactly():
     """rho = -1 at h = sigma_p / sigma_v: the composed test error is exactly 0, so every
     repetition covers it (test coverage 1) and its analytic coverage is 1."""
-    from sim.calibration import CalibrationStudyConfig, run_calibration_study
+    from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 
     config = CalibrationStudyConfig(rho=(-1.0,), horizon=1.5, reps=20, test_samples=500)
     for row in run_calibration_study(config):

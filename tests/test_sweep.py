@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from sim.cli import main
-from sim.sweep import load_sweep, plan_tasks, read_part_tables
+from sim.parallel.sweep import load_sweep, plan_tasks, read_part_tables
 
 SMALL = """\
 experiment = "closedloop"
@@ -422,7 +422,7 @@ def test_dask_worker_killed_mid_run_is_survived(files, long_reference, tmp_path)
     import psutil
     from distributed import Client
 
-    from sim.sweep import start_local_cluster
+    from sim.parallel.sweep import start_local_cluster
 
     cluster = start_local_cluster(2)
     try:

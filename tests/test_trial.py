@@ -6,11 +6,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from sim.batch import run_batch
-from sim.composition import Condition
-from sim.randomness import TrialDraws
-from sim.scenario import PAPER_SCENARIO
-from sim.trial import replay_trial
+from sim.engines.batch import run_batch
+from sim.experiments.trial import replay_trial
+from sim.model.deployment import Condition
+from sim.model.randomness import TrialDraws
+from sim.model.scenario import PAPER_SCENARIO
 
 TRIALS = 3000
 OUTCOME_KEYS = (

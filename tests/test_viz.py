@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from estimators.interfaces import PAPER_INTERFACES
-from sim.scenario import PAPER_SCENARIO
-from sim.trial import replay_trial
-from viz import trial_recording
-from viz.readback import RecordingData
-from viz.rerun_io import entity_name, write_recording
-from viz.trial_recording import record_trial
+from sim.experiments.trial import replay_trial
+from sim.model.scenario import PAPER_SCENARIO
+from viz.recordings import trial as trial_recording
+from viz.recordings.readback import RecordingData
+from viz.recordings.rerun_io import entity_name, write_recording
+from viz.recordings.trial import record_trial
 
 RERUN = Path(sys.executable).parent / "rerun"
 INDEX = 40  # at rho = +0.9 independence collides in this trial and the oracle does not
@@ -488,7 +488,7 @@ def test_record_collisions_writes_listed_trial_recordings(cli, tmp_path):
 
 
 def test_an_unwritable_place_is_a_usage_error(tmp_path):
-    from sim.options import UsageError
+    from sim.errors import UsageError
 
     (tmp_path / "file").write_text("not a directory")
     with pytest.raises(UsageError, match="cannot write recording"):

@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from sim.collision import may_overlap_in_step, swept_overlap
-from sim.scenario import PAPER_SCENARIO
-from sim.trial import replay_trial
-from sim.world import CrossingWorld
+from sim.engines.world import CrossingWorld
+from sim.experiments.trial import replay_trial
+from sim.model.collision import may_overlap_in_step, swept_overlap
+from sim.model.scenario import PAPER_SCENARIO
 
 W = PAPER_SCENARIO.collision_half_width  # 0.30 m
 

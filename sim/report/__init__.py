@@ -1,6 +1,6 @@
 """Rendering a paper run: the tables (from results.json) and the comparison with the paper.
 
-`render_tables` turns a results document (what `sim.paper` saves as results.json) into
+`render_tables` turns a results document (what `sim.experiments.paper` saves as results.json) into
 table1, sensitivity and calibration as Markdown and CSV; it takes no paper numbers, so the
 tables hold our results only. `render_report` sets every number the paper states
 (sim/data/paper_numbers.toml) beside ours, with our 95% Monte Carlo interval and a verdict
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from sim.metrics import binomial_se
-from sim.output import to_csv
+from sim.io.formats import to_csv
+from sim.stats.metrics import binomial_se
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 # Sample sizes behind the paper's numbers, per suite (paper_numbers.toml [protocol]).
@@ -408,7 +408,7 @@ def render_comparison(results: dict) -> dict[str, str]:
 
 def render_run_directory(run_dir) -> dict[str, str]:
     """The tables and report of a paper run directory, rendered again from its results.json."""
-    from sim.paper import load_results
+    from sim.experiments.paper import load_results
 
     results = load_results(Path(run_dir))
     return {**render_tables(results), **render_comparison(results)}
@@ -1620,7 +1620,7 @@ def _analytic_section(R: Results, numbers: dict) -> str:
     return (
         "\n## Analytic coverage (Eq. 5)\n\n"
         "C = 2Φ(z·s_ind/s_true) − 1 for the nominal 95% independence interval, from "
-        "`sim.metrics.analytic_coverage`.\n\n"
+        "`sim.stats.metrics.analytic_coverage`.\n\n"
         + _md_table(
             ["ρ", "s_ind² [m²]", "s_true² [m²]", "Eq. 5 [%]", "Paper [%]", "Monte Carlo [%]"],
             "rrrrrr",

@@ -37,8 +37,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.closedloop import outcome_dict
-from viz.rerun_io import (
+from sim.experiments.closedloop import outcome_dict
+from viz.recordings.rerun_io import (
     ALPHA_COLOR,
     FLIP_Y,
     TRUTH_COLOR,
@@ -101,7 +101,7 @@ def record_trial(path: Path, replay) -> None:
 
     Args:
         path: Target .rrd file (written atomically; parent directories are created).
-        replay: A `sim.trial.TrialReplay`.
+        replay: A `sim.experiments.trial.TrialReplay`.
     """
     names = list(replay.runs)
     write_recording(
@@ -525,15 +525,15 @@ def record_failures(run, config, result, n: int) -> list[tuple[int, str]]:
     all interfaces of the config) and written under run.path / recordings/.
 
     Args:
-        run: The `sim.rundir.RunDirectory` being written.
-        config: The `sim.closedloop.ClosedLoopConfig` of the batch.
-        result: Its `sim.closedloop.ClosedLoopResult`.
+        run: The `sim.io.rundir.RunDirectory` being written.
+        config: The `sim.experiments.closedloop.ClosedLoopConfig` of the batch.
+        result: Its `sim.experiments.closedloop.ClosedLoopResult`.
         n: Trials to record per (rho, alpha).
 
     Returns:
         (trial index, path relative to the run directory) of every recording written.
     """
-    from sim.trial import replay_trial
+    from sim.experiments.trial import replay_trial
 
     listed: list[tuple[int, str]] = []
     if n <= 0:

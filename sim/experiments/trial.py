@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 from estimators import Interface
 from estimators.dependence import TemporalDependence, make_error_law
 from planners import CrossingController
-from sim.composition import deploy_interface
-from sim.randomness import TrialDraws
-from sim.scenario import CrossingScenario
-from sim.world import TrialRun, run_trial
+from sim.engines.world import TrialRun, run_trial
+from sim.model.deployment import deploy_interface
+from sim.model.randomness import TrialDraws
+from sim.model.scenario import CrossingScenario
 
 
 @dataclass

@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sim.options import UsageError
+from sim.errors import UsageError
 
 MANIFEST = "manifest.json"
 

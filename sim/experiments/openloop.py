@@ -14,9 +14,9 @@ import numpy as np
 from scipy.special import ndtr
 
 from estimators.dependence import make_error_law
-from sim import metrics
-from sim.composition import deploy_interface
-from sim.randomness import Stream, generator
+from sim.model.deployment import deploy_interface
+from sim.model.randomness import Stream, generator
+from sim.stats import metrics
 
 
 @dataclass(frozen=True)

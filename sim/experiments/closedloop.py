@@ -8,12 +8,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from sim.batch import DEFAULT_CHUNK_TRIALS, run_batch, run_world_batch
-from sim.composition import Condition
-from sim.outcomes import TrialOutcomes, aggregate
-from sim.paired import mcnemar_exact, paired_bootstrap_ci
-from sim.randomness import Stream, generator
-from sim.scenario import PAPER_SCENARIO, CrossingScenario
+from sim.engines.batch import DEFAULT_CHUNK_TRIALS, run_batch, run_world_batch
+from sim.model.deployment import Condition
+from sim.model.outcomes import TrialOutcomes, aggregate
+from sim.model.randomness import Stream, generator
+from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
+from sim.stats.paired import mcnemar_exact, paired_bootstrap_ci
 
 
 @dataclass(frozen=True)

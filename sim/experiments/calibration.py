@@ -18,8 +18,8 @@ import numpy as np
 
 from estimators.dependence import ROUNDING, make_error_law
 from estimators.interfaces import sample_covariance
-from sim import metrics
-from sim.randomness import Stream, generator
+from sim.model.randomness import Stream, generator
+from sim.stats import metrics
 
 QUANTILES = ("0.05", "0.5", "0.95")
 
@@ -65,7 +65,7 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
         t_p, t_v = law.from_standard_normals(test_z[0], test_z[1])
         abs_test = np.abs(t_p + h * t_v)  # (reps, test_samples)
         # a degenerate law (|rho| = 1 at h = -rho sigma_p / sigma_v) has e_h = 0 exactly: set
-        # the sum's rounding back to 0, as sim.openloop does (else coverage is a coin flip)
+        # the sum's rounding back to 0, as the open loop does (else coverage is a coin flip)
         abs_test[abs_test <= ROUNDING * (np.abs(t_p) + np.abs(h * t_v))] = 0.0
         for n_cal in config.n_cal:
             c = sample_covariance(calibration[:, :n_cal])

@@ -2,7 +2,7 @@
 
 Each statistic is written twice:
 
-* as a figure (viz.rerun_plot), drawn in a 2D view: one line per interface against the
+* as a figure (viz.recordings.plot), drawn in a 2D view: one line per interface against the
   actual rho (or alpha) values, with +-1 Monte Carlo standard error bars. This is what
   the default layout shows, because Rerun's time-series view can only plot against a
   timeline (integers or times) and has no error bars;
@@ -40,8 +40,14 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from viz.rerun_io import ALPHA_COLOR, FLIP_Y, entity_name, interface_color, write_recording
-from viz.rerun_plot import Series, log_plot, plot_view
+from viz.recordings.plot import Series, log_plot, plot_view
+from viz.recordings.rerun_io import (
+    ALPHA_COLOR,
+    FLIP_Y,
+    entity_name,
+    interface_color,
+    write_recording,
+)
 
 CLOSEDLOOP_APPLICATION_ID = "composim_closedloop"
 OPENLOOP_APPLICATION_ID = "composim_openloop"
@@ -189,7 +195,7 @@ def record_closedloop(path: Path, config, rows: list[dict]) -> None:
 
     Args:
         path: Target .rrd file (written atomically; parent directories are created).
-        config: The `sim.closedloop.ClosedLoopConfig` of the batch.
+        config: The `sim.experiments.closedloop.ClosedLoopConfig` of the batch.
         rows: The closed-loop JSON rows (one per rho x interface x alpha).
     """
     rhos = sorted({r["rho"] for r in rows})
@@ -295,7 +301,7 @@ def record_openloop(path: Path, config, rows: list[dict]) -> None:
 
     Args:
         path: Target .rrd file (written atomically; parent directories are created).
-        config: The `sim.openloop.OpenLoopConfig` of the evaluation.
+        config: The `sim.experiments.openloop.OpenLoopConfig` of the evaluation.
         rows: The open-loop JSON rows (one per rho x horizon x interface).
     """
     rho_timeline, rho_scale = value_timeline("rho", [r["rho"] for r in rows])

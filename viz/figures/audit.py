@@ -23,7 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from viz.figures import RC, interface_style
+from viz.figures.paper import RC, interface_style
 
 DPI = 130  # [dots per inch]
 PANEL = (3.3, 2.7)  # size of one panel [in]
@@ -32,7 +32,7 @@ MAX_COMPOSITIONS = 4  # rows of the coverage-against-level figure
 MAX_PAIRS = 6  # scatter figures for k modules
 CHI2_2_95 = 5.991464547107979  # chi-square quantile, 2 dof, 0.95: the 95% ellipse
 
-# The interfaces' styles are the figures' (viz.figures), with the audit's own labels.
+# The interfaces' styles are the figures' (viz.figures.paper), with the audit's own labels.
 AUDIT_LABELS = {
     "independence": "independence",
     "oracle": "oracle (log covariance)",

@@ -30,9 +30,8 @@ from scipy.special import ndtri
 from estimators import GaussianErrorLaw, GaussianPrediction, MarginalReport, make_interface
 from estimators.dependence import make_error_law
 from estimators.interfaces import PAPER_INTERFACES, Evidence
-from sim import metrics
-from sim.calibration import CalibrationStudyConfig, run_calibration_study
-from sim.closedloop import (
+from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
+from sim.experiments.closedloop import (
     ClosedLoopConfig,
     ClosedLoopResult,
     closedloop_document,
@@ -40,23 +39,24 @@ from sim.closedloop import (
     run_closedloop,
     trials_table,
 )
-from sim.composition import deploy_interface
-from sim.extensions import (
+from sim.experiments.extensions import (
     EXTENSIONS_DIR,
     ExtensionsConfig,
     render_extension_tables,
     run_extensions,
 )
-from sim.openloop import (
+from sim.experiments.openloop import (
     OpenLoopConfig,
     OpenLoopSamples,
     composed_samples,
     conflict_risk_at_queries,
     run_openloop,
 )
-from sim.output import to_csv, to_json
-from sim.randomness import DEFAULT_SEED
-from sim.trial import TrialReplay, replay_trial
+from sim.experiments.trial import TrialReplay, replay_trial
+from sim.io.formats import to_csv, to_json
+from sim.model.deployment import deploy_interface
+from sim.model.randomness import DEFAULT_SEED
+from sim.stats import metrics
 
 QUICK_FACTOR = 10  # --quick divides samples, trials and repetitions by this
 RESULTS = "results.json"
@@ -227,11 +227,11 @@ class StageLog:
 
 
 def openloop_details(config: OpenLoopConfig, rho: float, samples: OpenLoopSamples) -> dict:
-    """What the open-loop rows leave out, from the same draws as `sim.openloop`.
+    """What the open-loop rows leave out, from the same draws as `sim.experiments.openloop`.
 
     Per interface: the Monte Carlo standard errors of NLL, Brier score and ECE, and the
     reliability curve of the conflict risk; per module: the component coverage at every
-    level. The composed errors, conflict events and risks come from `sim.openloop`'s own
+    level. The composed errors, conflict events and risks come from `sim.experiments.openloop`'s own
     `composed_samples` and `conflict_risk_at_queries`, so the Brier score and ECE
     recomputed here equal the rows' bit for bit (a test checks this).
 
@@ -328,8 +328,8 @@ def openloop_stage(
     response_rho: tuple[float, ...] = (),
     ratios: tuple[float, ...] = (),
 ) -> dict:
-    """Open-loop rows (`sim.openloop`) with their standard errors, components, reliability,
-    and the variance response at `response_rho`."""
+    """Open-loop rows (`sim.experiments.openloop`) with their standard errors, components,
+    reliability, and the variance response at `response_rho`."""
     rows = run_openloop(config)
     samples = OpenLoopSamples.draw(config)
     reliability = []
@@ -780,7 +780,7 @@ def run_paper(
     log: StageLog | None = None,
     drawing: Drawing | None = None,
 ) -> PaperRun:
-    """Run the reproduction into the run directory `run` (a `sim.rundir.RunDirectory`).
+    """Run the reproduction into the run directory `run` (a `sim.io.rundir.RunDirectory`).
 
     Writes results.json, table1.{md,csv}, sensitivity.{md,csv}, calibration.{md,csv},
     report.md, summary.{md,csv}, trials.parquet, and, through `drawing`, the figures and

@@ -19,10 +19,10 @@ from estimators.interfaces import (
     canonical_interface_name,
 )
 from sim import options as opt
-from sim.options import UsageError
-from sim.output import Column, fixed, percent, to_csv, to_json, to_table
-from sim.randomness import DEFAULT_SEED
-from sim.scenario import PAPER_SCENARIO
+from sim.errors import UsageError
+from sim.io.formats import Column, fixed, percent, to_csv, to_json, to_table
+from sim.model.randomness import DEFAULT_SEED
+from sim.model.scenario import PAPER_SCENARIO
 
 PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
 
@@ -145,7 +145,7 @@ def _emit(args, document: dict, columns: list[Column]) -> None:
 def _rrd_path(args) -> Path | None:
     if getattr(args, "rrd", None) is None:
         return None
-    from sim.rundir import check_new_output
+    from sim.io.rundir import check_new_output
 
     path = Path(args.rrd)
     if path.is_dir():
@@ -172,7 +172,7 @@ def _check_writable_place(option: str, path: Path) -> None:
 
 
 def openloop_config(args):
-    from sim.openloop import OpenLoopConfig
+    from sim.experiments.openloop import OpenLoopConfig
 
     _, level_texts = opt.number_list(
         "--levels", args.levels, lo=0.0, hi=1.0, lo_open=True, hi_open=True
@@ -232,7 +232,7 @@ def _maybe(render, value) -> str:
 def cmd_openloop(args) -> int:
     from dataclasses import asdict
 
-    from sim.openloop import run_openloop
+    from sim.experiments.openloop import run_openloop
 
     _format(args)
     config = openloop_config(args)
@@ -244,7 +244,7 @@ def cmd_openloop(args) -> int:
     document = {"config": asdict(config), "rows": rows}
     _emit(args, document, openloop_columns(config))
     if rrd is not None:
-        from viz.batch_recording import record_openloop
+        from viz.recordings.batch import record_openloop
 
         record_openloop(rrd, config, rows)
     if run is not None:
@@ -258,7 +258,7 @@ def cmd_openloop(args) -> int:
 
 
 def calibration_config(args):
-    from sim.calibration import CalibrationStudyConfig
+    from sim.experiments.calibration import CalibrationStudyConfig
 
     rho = _rho(args.rho)
     marginals, dependence = _error_model(
@@ -299,7 +299,7 @@ CALIBRATION_COLUMNS: list[Column] = [
 def cmd_calibration(args) -> int:
     from dataclasses import asdict
 
-    from sim.calibration import run_calibration_study
+    from sim.experiments.calibration import run_calibration_study
 
     _format(args)
     config = calibration_config(args)
@@ -326,7 +326,7 @@ def _scenario(args):
 
 
 def closedloop_config(args):
-    from sim.closedloop import ClosedLoopConfig
+    from sim.experiments.closedloop import ClosedLoopConfig
 
     engine = args.engine
     if engine not in ("batch", "pymunk"):
@@ -370,7 +370,7 @@ CLOSEDLOOP_COLUMNS: list[Column] = [
 
 
 def cmd_closedloop(args) -> int:
-    from sim.closedloop import closedloop_document, run_closedloop, trials_table
+    from sim.experiments.closedloop import closedloop_document, run_closedloop, trials_table
 
     _format(args)
     config = closedloop_config(args)
@@ -387,7 +387,7 @@ def cmd_closedloop(args) -> int:
     document = closedloop_document(config, result)
     _emit(args, document, CLOSEDLOOP_COLUMNS)
     if rrd is not None:
-        from viz.batch_recording import record_closedloop
+        from viz.recordings.batch import record_closedloop
 
         record_closedloop(rrd, config, document["rows"])
     if run is not None:
@@ -395,7 +395,7 @@ def cmd_closedloop(args) -> int:
         run.timing("closedloop", elapsed)
         extra = ""
         if n_record:
-            from viz.trial_recording import record_failures
+            from viz.recordings.trial import record_failures
 
             listed = record_failures(run, config, result, n_record)
             extra = "\n## Recorded collisions\n\n" + (
@@ -445,8 +445,8 @@ STEP_KEYS = (
 def cmd_trial(args) -> int:
     from dataclasses import replace
 
-    from sim.closedloop import outcome_dict
-    from sim.trial import replay_trial
+    from sim.experiments.closedloop import outcome_dict
+    from sim.experiments.trial import replay_trial
 
     _format(args)
     rho_values = _rho(args.rho)
@@ -529,7 +529,7 @@ def cmd_trial(args) -> int:
                 f"completion_time_s={o['completion_time_s']:g} timed_out={o['timed_out']}\n"
             )
     if rrd is not None:
-        from viz.trial_recording import record_trial
+        from viz.recordings.trial import record_trial
 
         record_trial(rrd, replace(replay))
         log(f"trial: recording written to {rrd}")
@@ -557,8 +557,8 @@ TRIAL_COLUMNS: list[Column] = [
 def cmd_paper(args) -> int:
     import importlib
 
-    from sim.paper import Drawing, PaperConfig, StageLog, run_paper
-    from sim.rundir import RunDirectory
+    from sim.experiments.paper import Drawing, PaperConfig, StageLog, run_paper
+    from sim.io.rundir import RunDirectory
 
     workers = opt.number("--workers", args.workers, lo=1, hi=64, kind=int)
     config = PaperConfig.protocol(quick=args.quick, seed=_seed(args))
@@ -566,10 +566,10 @@ def cmd_paper(args) -> int:
     run = RunDirectory(Path(args.out), command="paper", config=config.as_dict(), force=args.force)
     callbacks = {}
     for module, names in (
-        ("viz.figures", ("render_figures",)),
-        ("viz.extension_figures", ("render_extension_figures",)),
-        ("viz.trial_recording", ("record_trial",)),
-        ("viz.batch_recording", ("record_closedloop", "record_openloop")),
+        ("viz.figures.paper", ("render_figures",)),
+        ("viz.figures.extensions", ("render_extension_figures",)),
+        ("viz.recordings.trial", ("record_trial",)),
+        ("viz.recordings.batch", ("record_closedloop", "record_openloop")),
     ):
         try:
             found = importlib.import_module(module)
@@ -600,7 +600,7 @@ def cmd_paper(args) -> int:
 def _sweep_executor(args):
     import re
 
-    from sim.sweep import Executor, default_workers
+    from sim.parallel.sweep import Executor, default_workers
 
     kind = args.executor
     if kind not in ("serial", "processes", "dask"):
@@ -651,7 +651,7 @@ def _sweep_columns(sweep) -> list[Column]:
 
 
 def cmd_sweep(args) -> int:
-    from sim.sweep import default_out, load_sweep, run_sweep
+    from sim.parallel.sweep import default_out, load_sweep, run_sweep
 
     _format(args)
     executor = _sweep_executor(args)
@@ -683,7 +683,7 @@ def cmd_sweep(args) -> int:
 
 def cmd_audit(args) -> int:
     from sim import audit
-    from sim.rundir import sha256
+    from sim.io.rundir import sha256
 
     _format(args)
     if args.example is not None:
@@ -726,7 +726,7 @@ def cmd_audit(args) -> int:
     else:
         _emit(args, document, [])
     if run is not None:
-        from viz.audit_figures import write_audit_figures
+        from viz.figures.audit import write_audit_figures
 
         figures = write_audit_figures(run, result, document)
         run.write_text("audit.json", to_json(document))
@@ -744,7 +744,7 @@ def cmd_audit(args) -> int:
 def _open_run(args, command: str, config: dict):
     if not getattr(args, "out", None):
         return None
-    from sim.rundir import RunDirectory
+    from sim.io.rundir import RunDirectory
 
     return RunDirectory(Path(args.out), command=command, config=config, force=args.force)
 
@@ -983,7 +983,3 @@ def _main(argv: list[str] | None) -> int:
         traceback.print_exc()
         print("composim: internal error (this is a bug; the traceback is above)", file=sys.stderr)
         return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -15,10 +15,10 @@ from scipy.special import betaincinv
 from estimators import MarginalReport
 from estimators.dependence import GaussianErrorLaw
 from estimators.interfaces import Evidence, conformal_rank, make_interface
-from sim import metrics
-from sim.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
-from sim.openloop import OpenLoopConfig, run_openloop
-from sim.output import fixed, percent, to_csv, to_table
+from sim.experiments.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
+from sim.experiments.openloop import OpenLoopConfig, run_openloop
+from sim.io.formats import fixed, percent, to_csv, to_table
+from sim.stats import metrics
 
 EXTENSIONS_DIR = "extensions"  # the run directory's subfolder for these studies
 MARGINALS = ("gaussian", "laplace", "t:5", "uniform")

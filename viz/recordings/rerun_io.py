@@ -19,10 +19,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.options import UsageError
+from sim.errors import UsageError
 
 # Colours [RGB] per interface kind, shared by every view of every recording.
-# Brighter than the figures' palette (viz.figures), which is made for white paper: the
+# Brighter than the figures' palette (viz.figures.paper), which is made for white paper: the
 # viewer's background is dark, where the figures' black oracle would vanish.
 INTERFACE_COLORS: dict[str, tuple[int, int, int]] = {
     "independence": (230, 75, 60),

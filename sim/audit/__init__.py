@@ -56,11 +56,11 @@ import numpy as np
 from scipy.special import chdtr, chdtrc, ndtr, stdtr
 
 from estimators.interfaces import conformal_quantile
-from sim import metrics
 from sim import options as opt
-from sim.options import UsageError
-from sim.output import Column, percent, to_table
-from sim.randomness import DEFAULT_SEED, Stream, generator
+from sim.errors import UsageError
+from sim.io.formats import Column, percent, to_table
+from sim.model.randomness import DEFAULT_SEED, Stream, generator
+from sim.stats import metrics
 
 CONFIDENCE = 0.95  # confidence of every interval the audit reports
 MIN_ROWS = 10  # fewest complete rows an audit (or a group) accepts [rows]
@@ -1627,7 +1627,7 @@ def example_log_text(seed: int = DEFAULT_SEED) -> str:
 
 def write_example_log(path: Path, seed: int = DEFAULT_SEED, force: bool = False) -> Path:
     """Write `example_log_text(seed)` to `path` atomically (refusing to overwrite)."""
-    from sim.rundir import atomic_write_text, check_new_output
+    from sim.io.rundir import atomic_write_text, check_new_output
 
     path = Path(path)
     if path.is_dir():

@@ -39,16 +39,21 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.options import UsageError
-from sim.outcomes import ConditionTotals, TrialOutcomes
-from sim.rundir import MANIFEST, RunDirectory, atomic_write_bytes, atomic_write_text, to_toml
+from sim.errors import UsageError
+from sim.io.rundir import MANIFEST, RunDirectory, atomic_write_bytes, atomic_write_text, to_toml
+from sim.model.outcomes import ConditionTotals, TrialOutcomes
 
 EXPERIMENTS = ("openloop", "closedloop", "calibration")
 TOP_LEVEL_KEYS = ("experiment", "params", "grid", "zip")
 DEFAULT_CHUNK_TRIALS = 32_768  # trials per closed-loop task [trials]
 IN_FLIGHT_PER_WORKER = 2  # tasks submitted ahead per worker (bounds driver memory)
 MAX_POOL_RESTARTS = 3  # worker-process deaths survived by the processes executor
-WORKER_MODULES = ("sim.sweep", "sim.batch", "sim.openloop", "sim.calibration")  # preloaded
+WORKER_MODULES = (
+    "sim.parallel.sweep",
+    "sim.engines.batch",
+    "sim.experiments.openloop",
+    "sim.experiments.calibration",
+)  # preloaded
 
 # Parameter kinds: how a TOML value is checked and spelt for the command line's parser.
 NUMBER, INTEGER, NAME, LEVELS = "number", "integer", "name", "levels"
@@ -558,7 +563,7 @@ def execute_task(task: Task) -> TaskResult:
     c = task.config
     outcomes = None
     if task.experiment == "closedloop":
-        from sim.batch import run_batch
+        from sim.engines.batch import run_batch
 
         (outcomes,) = run_batch(
             c.conditions(),
@@ -579,11 +584,11 @@ def execute_task(task: Task) -> TaskResult:
         if not task.with_trials:
             outcomes = None
     elif task.experiment == "openloop":
-        from sim.openloop import run_openloop
+        from sim.experiments.openloop import run_openloop
 
         record["rows"] = run_openloop(c)
     else:
-        from sim.calibration import run_calibration_study
+        from sim.experiments.calibration import run_calibration_study
 
         record["rows"] = run_calibration_study(c)
     return TaskResult(record=record, outcomes=outcomes, version=__version__)
@@ -1072,7 +1077,7 @@ def run_sweep(
         no_trials: Write no per-trial parts; tasks then send back only their totals.
     """
     from sim import __version__
-    from sim.output import flatten, to_csv
+    from sim.io.formats import flatten, to_csv
 
     t0 = time.perf_counter()
     run, chunk, parts = open_run(

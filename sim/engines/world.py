@@ -17,9 +17,9 @@ import pymunk
 from estimators import Interface
 from estimators.dependence import INDEPENDENT_IN_TIME, TemporalDependence
 from planners import CrossingController
-from sim.collision import may_overlap_in_step, swept_overlap
-from sim.outcomes import NO_COLLISION, TrialOutcomes
-from sim.scenario import CrossingScenario
+from sim.model.collision import may_overlap_in_step, swept_overlap
+from sim.model.outcomes import NO_COLLISION, TrialOutcomes
+from sim.model.scenario import CrossingScenario
 
 ROBOT, OBSTACLE = 1, 2  # pymunk collision types
 

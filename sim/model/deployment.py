@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimators import Evidence, Interface, MarginalReport, make_interface
-from sim.randomness import calibration_normals
+from sim.model.randomness import calibration_normals
 
 
 @dataclass(frozen=True)

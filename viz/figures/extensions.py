@@ -1,4 +1,4 @@
-"""Figures of the extension studies (sim.extensions), drawn from their rows alone.
+"""Figures of the extension studies (sim.experiments.extensions), drawn from their rows alone.
 
 coverage_map.png: analytic 95% coverage of the Gaussian interfaces over horizon x rho.
 budget_guarantee.png: coverage of budget:RB against the true rho.
@@ -13,9 +13,9 @@ import numpy as np
 from matplotlib.colors import TwoSlopeNorm
 from matplotlib.lines import Line2D
 
-from viz.figures import FULL_WIDTH, RC, interface_style, to_png
-from viz.figures import _kw as style_kwargs
-from viz.figures import _new_figure as new_figure
+from viz.figures.paper import FULL_WIDTH, RC, interface_style, to_png
+from viz.figures.paper import _kw as style_kwargs
+from viz.figures.paper import _new_figure as new_figure
 
 NOMINAL = 0.95
 

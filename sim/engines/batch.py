@@ -13,11 +13,11 @@ import numpy as np
 from estimators import Interface
 from estimators.dependence import INDEPENDENT_IN_TIME, TemporalDependence, make_error_law
 from planners import CrossingController
-from sim.collision import may_overlap_in_step, swept_overlap
-from sim.composition import Condition, deploy_interface
-from sim.outcomes import NO_COLLISION, TrialOutcomes
-from sim.randomness import TRIAL_BLOCK, TrialDraws
-from sim.scenario import CrossingScenario
+from sim.model.collision import may_overlap_in_step, swept_overlap
+from sim.model.deployment import Condition, deploy_interface
+from sim.model.outcomes import NO_COLLISION, TrialOutcomes
+from sim.model.randomness import TRIAL_BLOCK, TrialDraws
+from sim.model.scenario import CrossingScenario
 
 DEFAULT_CHUNK_TRIALS = 32 * TRIAL_BLOCK  # trials per chunk [trials]
 
@@ -106,7 +106,7 @@ def run_world_chunk(
     temporal: TemporalDependence = INDEPENDENT_IN_TIME,
 ) -> TrialOutcomes:
     """`run_chunk` one trial at a time in the pymunk world (the reference engine)."""
-    from sim.world import run_trial  # pymunk is only needed by this engine
+    from sim.engines.world import run_trial  # pymunk is only needed by this engine
 
     outcomes = []
     for j in range(draws.n_trials):

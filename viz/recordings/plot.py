@@ -5,7 +5,7 @@ error bars, and its legend lists every series. For batch statistics against rho 
 a plain figure reads better: lines and markers per interface, +-1 se error bars, tick
 labels at the actual parameter values, a legend beside the frame. Each figure lives in
 a plot box of PLOT_WIDTH x PLOT_HEIGHT units under its own entity; the numbers
-themselves are logged separately as Scalars (see viz.batch_recording), so nothing here
+themselves are logged separately as Scalars (see viz.recordings.batch), so nothing here
 has to be read back.
 """
 
