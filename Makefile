@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint paper paper-quick screenshot bench clean
+.PHONY: install test lint paper paper-check paper-quick screenshot bench clean
 
 install: $(STAMP)
 
@@ -24,6 +24,10 @@ test: lint
 
 paper: install
 	$(BIN)/composim paper --out runs/paper --force
+
+# The full run's results files, byte for byte, against the hashes pinned in runs/paper.sha256.
+paper-check: paper
+	cd runs/paper && sha256sum --check --quiet ../paper.sha256 && echo "paper results: identical to runs/paper.sha256"
 
 paper-quick: install
 	$(BIN)/composim paper --quick --out runs/paper-quick --force

@@ -7,6 +7,7 @@ one worker and a perturbed copy of the paper's numbers serve most tests.
 from __future__ import annotations
 
 import copy
+import hashlib
 import importlib.util
 import io
 import json
@@ -427,3 +428,16 @@ def test_variance_response_at_ratio_one_is_the_oracle(quick_run):
         for key in ("nll", "brier", "ece"):
             assert row[key] == pytest.approx(oracle[key], rel=1e-9, abs=1e-12), key
         assert row["coverage"] == pytest.approx(oracle["coverage"]["0.95"], abs=1e-9)
+
+
+def test_quick_run_results_are_pinned(quick_run):
+    """The results files of `paper --quick` are byte-identical to the pinned hashes.
+
+    A change that moves any number must say so and update tests/data/paper_quick.sha256
+    (and runs/paper.sha256, checked by `make paper-check` on the full run).
+    """
+    out, _ = quick_run
+    pinned = (ROOT / "tests" / "data" / "paper_quick.sha256").read_text().splitlines()
+    for line in pinned:
+        digest, name = line.split()
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
