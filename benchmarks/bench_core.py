@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from estimators.dependence import make_error_law
-from sim.engines.batch import run_batch, run_world_batch
+from estimators.laws import make_error_law
+from sim.engines import run_batch, run_world_batch
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.model.deployment import Condition
@@ -42,7 +42,7 @@ def best_of(fn, repeat: int = 3) -> float:
 def peak_memory_mb(trials: int) -> float:
     code = (
         "import resource\n"
-        "from sim.engines.batch import run_batch\n"
+        "from sim.engines import run_batch\n"
         "from sim.model.deployment import Condition\n"
         "from sim.model.scenario import PAPER_SCENARIO\n"
         f"run_batch([Condition(0.9, 'oracle', 0.05)], {trials}, seed=1, sigma_p=0.3, sigma_v=0.2,"

@@ -7,7 +7,7 @@ Measures, on this machine:
      end in fresh processes (median of interleaved runs); target: --rrd adds < 0.3 s;
   2. the parts of that difference: importing viz.recordings.trial (i.e. rerun) in a
      process that already imported sim, and record_trial itself (in-process median);
-  3. record_failures for 30 collided trials of a closed-loop batch (rho 0.9, the paper's
+  3. record_collisions for 30 collided trials of a closed-loop batch (rho 0.9, the paper's
      interfaces); target: < 10 s;
   4. threads and resident memory after writing 200 recordings in one process.
 """
@@ -74,21 +74,9 @@ def bench_import(repeats: int) -> None:
 
 
 def _replay(interfaces, index=40):
-    from sim.experiments.trial import replay_trial
-    from sim.model.scenario import PAPER_SCENARIO
+    from sim.experiments.trial import TrialConfig, replay_trial
 
-    return replay_trial(
-        index,
-        rho=0.9,
-        interfaces=list(interfaces),
-        alpha=0.05,
-        seed=20260719,
-        radius=0.5,
-        sigma_p=0.3,
-        sigma_v=0.2,
-        n_cal=1000,
-        scenario=PAPER_SCENARIO,
-    )
+    return replay_trial(TrialConfig(index=index, rho=0.9, interfaces=tuple(interfaces)))
 
 
 def bench_record_trial(repeats: int, tmp: Path) -> None:
@@ -106,17 +94,17 @@ def bench_record_trial(repeats: int, tmp: Path) -> None:
 
 
 def bench_failures(tmp: Path, n: int = 30) -> None:
+    from sim.cli.experiments import record_collisions
     from sim.experiments.closedloop import ClosedLoopConfig, run_closedloop
     from sim.io.rundir import RunDirectory
-    from viz.recordings.trial import record_failures
 
     config = ClosedLoopConfig(rho=(0.9,), trials=30_000)
     result = run_closedloop(config)
     run = RunDirectory(tmp / "failures", command="bench", config={"seed": config.seed})
     t0 = time.perf_counter()
-    listed = record_failures(run, config, result, n)
+    listed = record_collisions(run, config, result, n)
     elapsed = time.perf_counter() - t0
-    print(f"record_failures: {len(listed)} trials x {len(config.interfaces)} interfaces "
+    print(f"record_collisions: {len(listed)} trials x {len(config.interfaces)} interfaces "
           f"in {elapsed:.2f} s ({elapsed / max(len(listed), 1):.3f} s per trial)")  # fmt: skip
 
 

@@ -14,10 +14,9 @@ import functools
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize
 from scipy.special import log_ndtr, ndtr, ndtri, stdtr, stdtrit
 
-from estimators.dependence import correlated_sum_variance
+from estimators.composition import correlated_sum_variance
 
 _EPS = 1e-15  # keeps uniforms strictly inside (0, 1)
 
@@ -351,6 +350,8 @@ def solve_theta(marginal: Marginal, copula: Copula, rho: float) -> float:
         return lo if r_lo <= r_hi else hi
     if rho >= max(r_lo, r_hi):
         return hi if r_hi >= r_lo else lo
+    from scipy import optimize  # only a copula other than the Gaussian one needs the solver
+
     return float(
         optimize.brentq(lambda th: pearson_rho(marginal, copula, th) - rho, lo, hi, xtol=1e-12)
     )

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.interfaces import GaussianPrediction, Interface
+from estimators.interfaces import Interface
+from estimators.predictions import GaussianPrediction
 
 
 def time_to_crossing(robot_x: np.ndarray, speed: float) -> np.ndarray:

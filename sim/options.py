@@ -100,6 +100,7 @@ class Option:
         parse: For names: text -> canonical name, raising ValueError when invalid.
         field: The config attribute holding the resolved value (default: `key`).
         sweep: Whether a sweep file may set it (False for how a run is done, not what).
+        expand: Words that stand for a list of names (``all``).
     """
 
     key: str
@@ -115,6 +116,7 @@ class Option:
     parse: Callable[[str], object] | None = None
     field: str | None = None
     sweep: bool = True
+    expand: Mapping[str, tuple] | None = None
 
     @property
     def flag(self) -> str:
@@ -147,6 +149,8 @@ class Option:
         """
         rng = dict(lo=self.lo, hi=self.hi, lo_open=self.lo_open, hi_open=self.hi_open)
         if self.kind is str:
+            if self.expand and str(text).strip() in self.expand:
+                return tuple(self.expand[str(text).strip()])
             if self.many:
                 return name_list(self.flag, text, self.parse)
             try:
@@ -182,3 +186,8 @@ def read_all(table: OptionTable, texts: Mapping[str, str]) -> dict[str, object]:
 def defaults(table: OptionTable) -> dict[str, str]:
     """The default text of every option of `table`."""
     return {o.key: o.default for o in table}
+
+
+def config_fields(table: OptionTable, values: Mapping[str, object]) -> dict[str, object]:
+    """Config keyword arguments of the options that map to a plain config field."""
+    return {o.attribute: values[o.key] for o in table if "." not in o.attribute}

@@ -14,7 +14,7 @@ import pytest
 
 from estimators import GaussianErrorLaw, GaussianPrediction
 from planners import CrossingController, conflict_risk, time_to_crossing
-from sim.engines.batch import run_batch, run_world_batch
+from sim.engines import run_batch, run_world_batch
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import FIELDS, NO_COLLISION, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, TrialDraws

@@ -11,8 +11,8 @@ from scipy.stats import binomtest
 
 from estimators import Evidence, MarginalReport, make_interface
 from estimators.copulas import parse_copula, parse_marginal, reachable_rho
-from estimators.dependence import TemporalDependence, make_error_law
-from sim.engines.batch import run_batch
+from estimators.laws import TemporalDependence, make_error_law
+from sim.engines import run_batch
 from sim.experiments.extensions import ExtensionsConfig, budget_guarantee, conformal_band
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.model.deployment import Condition
@@ -177,7 +177,7 @@ def test_temporal_phi_zero_is_the_paper_protocol_bit_for_bit():
 def test_temporal_engines_agree():
     """The pymunk world and the batch engine agree with errors correlated in time and
     non-Gaussian errors (the shared step rule)."""
-    from sim.engines.batch import run_world_batch
+    from sim.engines import run_world_batch
 
     kw = dict(seed=9, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=200, scenario=PAPER_SCENARIO)
     extra = dict(temporal_phi=0.6, marginals="laplace", dependence="frank")

@@ -24,7 +24,7 @@ from estimators.interfaces import canonical_interface_name
 from sim import options as opt
 from sim.cli import main
 from sim.errors import UsageError
-from sim.parallel.sweep import EXPERIMENTS, PARAMETERS, load_sweep
+from sim.parallel.sweepfile import EXPERIMENTS, PARAMETERS, load_sweep
 
 FUZZ = settings(
     derandomize=True,

@@ -22,16 +22,11 @@ import pytest
 from scipy.special import ndtr
 
 from sim import report
-from sim.experiments.paper import (
-    Drawing,
-    PaperConfig,
-    StageLog,
-    empirical_calibration_spread,
-    exact_fraction_within,
-    load_results,
-    openloop_details,
-    run_paper,
-)
+from sim.cli.paper import StageLog, run_paper
+from sim.experiments.checks import empirical_calibration_spread, exact_fraction_within
+from sim.experiments.openloop import openloop_details
+from sim.experiments.paper import PaperConfig
+from sim.io.results import load_results
 from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
 from sim.stats import metrics
@@ -86,15 +81,13 @@ def perturbed_numbers():
 @pytest.fixture(scope="module")
 def inline_run(tmp_path_factory, perturbed_numbers):
     """The quick run again, in this process, one worker, with perturbed paper numbers."""
-    from viz.figures.paper import render_figures
-
     out = tmp_path_factory.mktemp("paper") / "inline"
     config = PaperConfig.protocol(quick=True)
     run = RunDirectory(out, command="paper", config=config.as_dict())
     original = report.load_paper_numbers
     report.load_paper_numbers = lambda: perturbed_numbers
     try:
-        run_paper(config, run, workers=1, drawing=Drawing(render_figures=render_figures))
+        run_paper(config, run, workers=1, recordings=False, extension_figures=False)
     finally:
         report.load_paper_numbers = original
     run.finish()

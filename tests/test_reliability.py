@@ -953,7 +953,7 @@ def test_zero_horizon_every_variance_is_the_position_variance(rho):
 
 
 def config_law(config, rho):
-    from estimators.dependence import make_error_law
+    from estimators.laws import make_error_law
 
     return make_error_law(config.sigma_p, config.sigma_v, rho)
 

@@ -21,7 +21,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from sim.cli import main
-from sim.parallel.sweep import load_sweep, plan_tasks, read_part_tables
+from sim.parallel.sweep import read_part_tables
+from sim.parallel.sweepfile import load_sweep
+from sim.parallel.tasks import plan_tasks
 
 SMALL = """\
 experiment = "closedloop"
@@ -422,7 +424,7 @@ def test_dask_worker_killed_mid_run_is_survived(files, long_reference, tmp_path)
     import psutil
     from distributed import Client
 
-    from sim.parallel.sweep import start_local_cluster
+    from sim.parallel.executors import start_local_cluster
 
     cluster = start_local_cluster(2)
     try:

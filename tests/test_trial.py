@@ -6,8 +6,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from sim.engines.batch import run_batch
-from sim.experiments.trial import replay_trial
+from sim.engines import run_batch
+from sim.experiments.trial import TrialConfig, replay_trial
 from sim.model.deployment import Condition
 from sim.model.randomness import TrialDraws
 from sim.model.scenario import PAPER_SCENARIO
@@ -94,7 +94,7 @@ def test_replay_equals_batch_for_every_interface(rho):
         picks.update(np.flatnonzero(o.collided)[:2].tolist())
     for k in sorted(picks):
         replay = replay_trial(
-            k, rho=rho, interfaces=names, alpha=0.05, seed=99, scenario=PAPER_SCENARIO, **MODEL
+            TrialConfig(index=k, rho=rho, interfaces=tuple(names), alpha=0.05, seed=99, **MODEL)
         )
         for name, o in zip(names, full, strict=True):
             assert replay.runs[name].outcome.equals(o.take(slice(k, k + 1))), (k, name)
@@ -140,15 +140,10 @@ def test_replay_equals_batch_on_swept_only_collisions():
     checked = 0
     for c, o in zip(conditions, full, strict=True):
         for k in np.flatnonzero(o.swept_collided & ~o.collided)[:3].tolist():
-            replay = replay_trial(
-                k,
-                rho=c.rho,
-                interfaces=[c.interface],
-                alpha=c.alpha,
-                seed=20260719,
-                scenario=PAPER_SCENARIO,
-                **MODEL,
+            trial = TrialConfig(
+                index=k, rho=c.rho, interfaces=(c.interface,), alpha=c.alpha, **MODEL
             )
+            replay = replay_trial(trial)
             assert replay.runs[c.interface].outcome.equals(o.take(slice(k, k + 1))), (c, k)
             checked += 1
     assert checked >= 2

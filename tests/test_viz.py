@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from estimators.interfaces import PAPER_INTERFACES
-from sim.experiments.trial import replay_trial
+from sim.experiments.trial import TrialConfig, replay_trial
 from sim.model.scenario import PAPER_SCENARIO
 from viz.recordings import trial as trial_recording
 from viz.recordings.readback import RecordingData
@@ -48,16 +48,8 @@ def trial_entities(names) -> set[str]:
 
 def replay(interfaces, index=INDEX, rho=0.9, scenario=PAPER_SCENARIO):
     return replay_trial(
-        index,
-        rho=rho,
-        interfaces=list(interfaces),
-        alpha=0.05,
-        seed=20260719,
-        radius=0.5,
-        sigma_p=0.3,
-        sigma_v=0.2,
-        n_cal=1000,
-        scenario=scenario,
+        TrialConfig(index=index, rho=rho, interfaces=tuple(interfaces), alpha=0.05),
+        scenario,
     )
 
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from sim.engines.world import CrossingWorld
-from sim.experiments.trial import replay_trial
+from sim.experiments.trial import TrialConfig, replay_trial
 from sim.model.collision import may_overlap_in_step, swept_overlap
 from sim.model.scenario import PAPER_SCENARIO
 
@@ -125,16 +125,7 @@ def test_world_contact_is_the_box_overlap(y0):
 def replay():
     """Trial 9 at rho = 0.9 under every paper interface (matched world)."""
     return replay_trial(
-        9,
-        rho=0.9,
-        interfaces=["independence", "empirical", "oracle", "robust"],
-        alpha=0.05,
-        seed=20260719,
-        radius=0.5,
-        sigma_p=0.3,
-        sigma_v=0.2,
-        n_cal=1000,
-        scenario=PAPER_SCENARIO,
+        TrialConfig(index=9, rho=0.9, interfaces=("independence", "empirical", "oracle", "robust"))
     )
 
 
@@ -198,16 +189,8 @@ def test_timeout_when_the_robot_always_waits():
         max_steps=40,
     )
     r = replay_trial(
-        0,
-        rho=0.0,
-        interfaces=["robust"],
-        alpha=1e-12,
-        seed=1,
-        radius=0.5,
-        sigma_p=0.3,
-        sigma_v=0.2,
-        n_cal=10,
-        scenario=scenario,
+        TrialConfig(index=0, rho=0.0, interfaces=("robust",), alpha=1e-12, seed=1, n_cal=10),
+        scenario,
     )
     o = r.runs["robust"].outcome
     assert o.timed_out[0] and o.steps[0] == 40 and o.stop_steps[0] == 40

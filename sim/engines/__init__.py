@@ -1,0 +1,5 @@
+"""The closed-loop engines: one step rule (`step`), two physics (`batch`, `world`)."""
+
+from sim.engines.run import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch, run_world_batch, step_rule
+
+__all__ = ["DEFAULT_CHUNK_TRIALS", "ENGINES", "run_batch", "run_world_batch", "step_rule"]

@@ -3,60 +3,22 @@
 The robot and the obstacle are kinematic bodies with box shapes whose half-widths add up to
 the collision half-width, so pymunk's contact callback fires exactly when the relative
 position is inside the collision box. Gravity is zero and damping is one, so a kinematic
-body moves by p + v dt as NumPy computes it; the decision of each step comes from the same
-planner as the batch engine.
+body moves by p + v dt as NumPy computes it. The world is only the physics of a trial:
+the step rule that decides each move is `sim.engines.step`, as for the batch engine.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import pymunk
 
-from estimators import Interface
-from estimators.dependence import INDEPENDENT_IN_TIME, TemporalDependence
-from planners import CrossingController
+from sim.engines.step import StepRule, run_trials
 from sim.model.collision import may_overlap_in_step, swept_overlap
-from sim.model.outcomes import NO_COLLISION, TrialOutcomes
+from sim.model.outcomes import TrialOutcomes
+from sim.model.randomness import TrialDraws
 from sim.model.scenario import CrossingScenario
 
 ROBOT, OBSTACLE = 1, 2  # pymunk collision types
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """Everything one step of one trial computed, for tables and recordings.
-
-    Positions are at the start of the step (before the move) unless named `_after`.
-    """
-
-    step: int
-    t: float  # time at the start of the step [s]
-    robot_x: float  # [m]
-    obstacle_y: float  # [m]
-    e_p: float  # position error this step [m]
-    e_v: float  # velocity error this step [m/s]
-    y_hat: float  # published obstacle position [m]
-    v_hat: float  # published obstacle velocity [m/s]
-    tau: float  # time to crossing, the prediction horizon [s]
-    pred_mean: float  # predicted obstacle position at the crossing [m]
-    pred_std: float  # its standard deviation under the interface [m]
-    risk: float  # conflict risk q
-    go: bool
-    robot_x_after: float  # [m]
-    obstacle_y_after: float  # [m]
-    collided: bool  # overlap after the move (discrete)
-    swept_collided: bool  # overlap at some instant of the step
-
-
-@dataclass
-class TrialRun:
-    """One trial under one interface: its steps and its outcome."""
-
-    interface: str
-    steps: list[StepRecord] = field(default_factory=list)
-    outcome: TrialOutcomes | None = None
 
 
 class CrossingWorld:
@@ -98,85 +60,54 @@ class CrossingWorld:
         self.space.step(self.scenario.dt)
 
 
-def run_trial(
-    obstacle_y0: float,
-    obstacle_speed: float,
-    normals,
-    law,
-    interface: Interface,
-    controller: CrossingController,
-    scenario: CrossingScenario,
-    temporal: TemporalDependence = INDEPENDENT_IN_TIME,
-) -> TrialRun:
-    """Run one trial in the pymunk world and record every step.
+class WorldPhysics:
+    """The `Physics` of one trial in a `CrossingWorld`: pymunk moves the bodies and its
+    contact callback reports discrete contact."""
 
-    Args:
-        obstacle_y0: Obstacle start position [m].
-        obstacle_speed: Obstacle speed [m/s].
-        normals: Callable step -> (z1, z2), this trial's standard normals.
-        law: Joint law of the estimator errors.
-        interface: The uncertainty interface the planner consumes.
-        controller: The go/stop planner.
-        scenario: Geometry and limits.
-        temporal: Dependence of the errors across steps.
-    """
-    world = CrossingWorld(scenario, obstacle_y0, obstacle_speed)
-    run = TrialRun(interface=interface.name)
-    first, collided, swept, stops = NO_COLLISION, False, False, 0
-    steps, timed_out = scenario.max_steps, True
-    w = scenario.collision_half_width
-    latent = None
-    for k in range(scenario.max_steps):
-        x, y = world.robot.position.x, world.obstacle.position.y
-        latent = temporal.advance(latent, np.array(normals(k)))
-        e_p, e_v = law.from_standard_normals(latent[0], latent[1])
-        y_hat, v_hat = y + e_p, obstacle_speed + e_v
-        tau, prediction, risk, go = controller.plan(
-            interface, np.array([x]), np.array([y_hat]), np.array([v_hat])
-        )
-        go = bool(go[0])
-        world.step(go)
-        x_after, y_after = world.robot.position.x, world.obstacle.position.y
-        hit = world.in_contact
-        hit_swept = bool(
+    def __init__(self, scenario: CrossingScenario, obstacle_y0: float, obstacle_speed: float):
+        self.world = CrossingWorld(scenario, obstacle_y0, obstacle_speed)
+        self.half_width = scenario.collision_half_width
+
+    def positions(self):
+        return np.array([self.world.robot.position.x]), np.array([self.world.obstacle.position.y])
+
+    def move(self, go):
+        (x,), (y,) = self.positions()
+        self.world.step(bool(go[0]))
+        (x_after,), (y_after,) = after = self.positions()
+        w = self.half_width
+        swept = bool(
             may_overlap_in_step(x_after, y_after, x_after - x, y_after - y, w)
             and swept_overlap(x, x_after, y, y_after, w)
         )
-        if hit and not collided:
-            first = k
-        collided |= hit
-        swept |= hit_swept
-        stops += not go
-        run.steps.append(
-            StepRecord(
-                step=k,
-                t=round(k * scenario.dt, 9),
-                robot_x=x,
-                obstacle_y=y,
-                e_p=float(e_p),
-                e_v=float(e_v),
-                y_hat=float(y_hat),
-                v_hat=float(v_hat),
-                tau=float(tau[0]),
-                pred_mean=float(prediction.mean[0]),
-                pred_std=float(prediction.std[0]),
-                risk=float(risk[0]),
-                go=go,
-                robot_x_after=x_after,
-                obstacle_y_after=y_after,
-                collided=hit,
-                swept_collided=hit_swept,
-            )
-        )
-        if scenario.reached_goal(x_after):
-            steps, timed_out = k + 1, False
-            break
-    run.outcome = TrialOutcomes(
-        collided=np.array([collided]),
-        swept_collided=np.array([swept]),
-        first_collision_step=np.array([first], dtype=np.int32),
-        stop_steps=np.array([stops], dtype=np.int32),
-        steps=np.array([steps], dtype=np.int32),
-        timed_out=np.array([timed_out]),
+        return *after, np.array([self.world.in_contact]), np.array([swept])
+
+    def keep(self, running) -> None:
+        pass  # one trial: when it ends, the loop ends
+
+
+class OneTrial:
+    """The draws of trial j of a `TrialDraws`, as a set of one trial."""
+
+    n_trials = 1
+
+    def __init__(self, draws: TrialDraws, j: int) -> None:
+        self.draws, self.j = draws, j
+        self.obstacle_y0 = draws.obstacle_y0[j : j + 1]
+        self.obstacle_speed = draws.obstacle_speed[j : j + 1]
+
+    def normals(self, step: int) -> np.ndarray:
+        return self.draws.normals(step)[:, self.j : self.j + 1]
+
+
+def run_world_trial(draws, rule: StepRule, scenario: CrossingScenario, on_step=None):
+    """Run the one trial of `draws` (a set of one trial) in the pymunk world."""
+    physics = WorldPhysics(scenario, float(draws.obstacle_y0[0]), float(draws.obstacle_speed[0]))
+    return run_trials(draws, rule, physics, scenario, on_step)
+
+
+def run_world_chunk(draws: TrialDraws, rule: StepRule, scenario: CrossingScenario):
+    """Every trial of `draws`, one at a time in the pymunk world (the reference engine)."""
+    return TrialOutcomes.concatenate(
+        [run_world_trial(OneTrial(draws, j), rule, scenario) for j in range(draws.n_trials)]
     )
-    return run

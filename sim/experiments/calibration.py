@@ -16,30 +16,68 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.dependence import ROUNDING, make_error_law
+from estimators.composition import composed_error, covariance_sum_variance
 from estimators.interfaces import sample_covariance
+from sim.experiments import parameters as p
 from sim.model.randomness import Stream, generator
+from sim.options import Option, config_fields
 from sim.stats import metrics
 
 QUANTILES = ("0.05", "0.5", "0.95")
 
+OPTIONS: tuple[Option, ...] = (
+    p.RHO.with_default("-0.9,0.9"),
+    Option(
+        "n_cal",
+        "25,50,100,250,500,1000",
+        "calibration set sizes",
+        kind=int,
+        many=True,
+        lo=3,
+        hi=p.MAX_N_CAL,
+    ),
+    Option("reps", "400", "repetitions", kind=int, lo=1, hi=p.MAX_REPS),
+    Option("tolerance", "0.02", "coverage tolerance", lo=0.0, hi=1.0, lo_open=True),
+    p.SIGMA_P,
+    p.SIGMA_V,
+    Option("horizon", "3.0", "prediction horizon h [s]", lo=-p.MAX_HORIZON, hi=p.MAX_HORIZON),
+    Option(
+        "test_samples",
+        "10000",
+        "test samples per repetition",
+        kind=int,
+        lo=1,
+        hi=p.MAX_SAMPLES,
+    ),
+    p.SEED,
+    p.MARGINALS,
+    p.DEPENDENCE,
+)
+_DEFAULT = {o.key: o.value for o in OPTIONS}
+
 
 @dataclass(frozen=True)
-class CalibrationStudyConfig:
-    """Parameters of the finite joint calibration study."""
+class CalibrationStudyConfig(p.ErrorModel):
+    """Parameters of the finite joint calibration study (defaults: `OPTIONS`)."""
 
-    rho: tuple[float, ...] = (-0.9, 0.9)
-    n_cal: tuple[int, ...] = (25, 50, 100, 250, 500, 1000)
-    reps: int = 400
-    tolerance: float = 0.02  # |analytic coverage - level| counted as within [fraction]
+    rho: tuple[float, ...] = _DEFAULT["rho"]
+    n_cal: tuple[int, ...] = _DEFAULT["n_cal"]
+    reps: int = _DEFAULT["reps"]
+    tolerance: float = _DEFAULT["tolerance"]  # |analytic coverage - level| within [fraction]
     level: float = 0.95
-    sigma_p: float = 0.30  # [m]
-    sigma_v: float = 0.20  # [m/s]
-    horizon: float = 3.0  # [s]
-    test_samples: int = 10_000  # test samples per repetition
-    seed: int = 20260719
-    marginals: str = "gaussian"  # marginal law of each module's error
-    dependence: str = "gaussian"  # copula coupling the two errors
+    sigma_p: float = _DEFAULT["sigma_p"]  # [m]
+    sigma_v: float = _DEFAULT["sigma_v"]  # [m/s]
+    horizon: float = _DEFAULT["horizon"]  # [s]
+    test_samples: int = _DEFAULT["test_samples"]  # test samples per repetition
+    seed: int = _DEFAULT["seed"]
+    marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
+    dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
+
+
+def config_from(values: dict) -> CalibrationStudyConfig:
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
+    p.check_error_model(values)
+    return CalibrationStudyConfig(**config_fields(OPTIONS, values))
 
 
 def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
@@ -56,20 +94,15 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
     q = [float(x) for x in QUANTILES]
     rows = []
     for rho in config.rho:
-        law = make_error_law(
-            config.sigma_p, config.sigma_v, rho, config.marginals, config.dependence
-        )
+        law = config.error_law(rho)
         true_std = float(np.sqrt(max(float(law.composed_variance(h)), 0.0)))
         e_p, e_v = law.from_standard_normals(cal_z[..., 0], cal_z[..., 1])
         calibration = np.stack([e_p, e_v], axis=-1)  # (reps, n_max, 2)
         t_p, t_v = law.from_standard_normals(test_z[0], test_z[1])
-        abs_test = np.abs(t_p + h * t_v)  # (reps, test_samples)
-        # a degenerate law (|rho| = 1 at h = -rho sigma_p / sigma_v) has e_h = 0 exactly: set
-        # the sum's rounding back to 0, as the open loop does (else coverage is a coin flip)
-        abs_test[abs_test <= ROUNDING * (np.abs(t_p) + np.abs(h * t_v))] = 0.0
+        abs_test = np.abs(composed_error(t_p, t_v, h))  # (reps, test_samples)
         for n_cal in config.n_cal:
             c = sample_covariance(calibration[:, :n_cal])
-            std = np.sqrt(np.maximum(c[:, 0, 0] + h * h * c[:, 1, 1] + 2.0 * h * c[:, 0, 1], 0.0))
+            std = np.sqrt(covariance_sum_variance(c, h))
             tested = np.mean(abs_test <= (z_c * std)[:, None], axis=1)
             if law.is_gaussian:
                 analytic = metrics.analytic_coverage(std, true_std, config.level)

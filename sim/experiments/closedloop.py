@@ -4,37 +4,77 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from sim.engines.batch import DEFAULT_CHUNK_TRIALS, run_batch, run_world_batch
+from sim.engines import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch
+from sim.experiments import parameters as p
 from sim.model.deployment import Condition
 from sim.model.outcomes import TrialOutcomes, aggregate
-from sim.model.randomness import Stream, generator
+from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
+from sim.options import Option, config_fields
+from sim.stats import metrics
 from sim.stats.paired import mcnemar_exact, paired_bootstrap_ci
 
 
-@dataclass(frozen=True)
-class ClosedLoopConfig:
-    """Parameters of a closed-loop batch; conditions are rho x interface x alpha."""
+def _engine(text: str) -> str:
+    if text not in ENGINES:
+        raise ValueError(f"'{text}' is not one of {', '.join(ENGINES)}")
+    return text
 
-    rho: tuple[float, ...] = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
-    interfaces: tuple[str, ...] = ("independence", "empirical", "oracle", "robust")
-    alpha: tuple[float, ...] = (0.05,)
-    trials: int = 30_000  # matched trials per condition
-    seed: int = 20260719
-    radius: float = 0.50  # conflict radius [m]
-    sigma_p: float = 0.30  # [m]
-    sigma_v: float = 0.20  # [m/s]
-    n_cal: int = 1000  # calibration samples of the empirical interface
-    engine: str = "batch"  # batch | pymunk
-    chunk_trials: int = DEFAULT_CHUNK_TRIALS  # trials per chunk (memory, not results)
+
+OPTIONS: tuple[Option, ...] = (
+    p.RHO,
+    p.INTERFACE,
+    p.ALPHA,
+    p.TRIALS,
+    p.SEED,
+    p.RADIUS,
+    p.SIGMA_P,
+    p.SIGMA_V,
+    p.N_CAL,
+    p.MAX_STEPS_OPTION,
+    p.MARGINALS,
+    p.DEPENDENCE,
+    p.TEMPORAL_PHI,
+    Option("engine", "batch", "batch | pymunk", kind=str, parse=_engine, sweep=False),
+    Option(
+        "chunk_trials",
+        str(DEFAULT_CHUNK_TRIALS),
+        "trials per chunk (memory, not results)",
+        kind=int,
+        lo=1,
+        hi=p.MAX_TRIALS,
+        sweep=False,
+    ),
+)
+_DEFAULT = {o.key: o.value for o in OPTIONS}
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig(p.ErrorModel):
+    """Parameters of a closed-loop batch; conditions are rho x interface x alpha.
+
+    Defaults: `OPTIONS`.
+    """
+
+    rho: tuple[float, ...] = _DEFAULT["rho"]
+    interfaces: tuple[str, ...] = _DEFAULT["interface"]
+    alpha: tuple[float, ...] = _DEFAULT["alpha"]
+    trials: int = _DEFAULT["trials"]  # matched trials per condition
+    seed: int = _DEFAULT["seed"]
+    radius: float = _DEFAULT["radius"]  # conflict radius [m]
+    sigma_p: float = _DEFAULT["sigma_p"]  # [m]
+    sigma_v: float = _DEFAULT["sigma_v"]  # [m/s]
+    n_cal: int = _DEFAULT["n_cal"]  # calibration samples of the empirical interface
+    engine: str = _DEFAULT["engine"]  # batch | pymunk
+    chunk_trials: int = _DEFAULT["chunk_trials"]  # trials per chunk (memory, not results)
     scenario: CrossingScenario = field(default=PAPER_SCENARIO)
-    marginals: str = "gaussian"  # marginal law of each module's error
-    dependence: str = "gaussian"  # copula coupling the two errors
-    temporal_phi: float = 0.0  # AR(1) coefficient of the errors across steps
+    marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
+    dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
+    temporal_phi: float = _DEFAULT["temporal_phi"]  # AR(1) coefficient across steps
 
     def conditions(self) -> list[Condition]:
         """rho-major, then interface, then alpha."""
@@ -53,31 +93,59 @@ class ClosedLoopConfig:
 
 @dataclass(frozen=True)
 class ClosedLoopResult:
+    """The outcomes of every condition, in the config's order."""
+
     conditions: list[Condition]
     outcomes: list[TrialOutcomes]
 
+    def at(self, rho: float, interface: str, alpha: float) -> TrialOutcomes:
+        """The outcomes of one condition."""
+        for c, o in zip(self.conditions, self.outcomes, strict=True):
+            if (c.rho, c.interface, c.alpha) == (rho, interface, alpha):
+                return o
+        raise KeyError((rho, interface, alpha))
+
+
+def config_from(values: dict) -> ClosedLoopConfig:
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
+    p.check_error_model(values)
+    scenario = replace(PAPER_SCENARIO, max_steps=values["max_steps"])
+    return ClosedLoopConfig(**config_fields(OPTIONS, values), scenario=scenario)
+
 
 def run_closedloop(
-    config: ClosedLoopConfig, progress: Callable[[int], None] | None = None
+    config: ClosedLoopConfig,
+    progress: Callable[[int], None] | None = None,
+    *,
+    first_trial: int = 0,
+    trials: int | None = None,
 ) -> ClosedLoopResult:
-    """Run every condition of `config` on the same matched trials."""
+    """Run every condition of `config` on the same matched trials.
+
+    Args:
+        progress: Called with the number of trials of each finished chunk.
+        first_trial, trials: Run only trials [first_trial, first_trial + trials) (default:
+            all of the config's trials); a trial's outcome does not depend on the range.
+    """
     conditions = config.conditions()
-    kwargs = dict(
+    chunk = config.chunk_trials if config.engine == "batch" else TRIAL_BLOCK
+    outcomes = run_batch(
+        conditions,
+        config.trials if trials is None else trials,
+        first_trial=first_trial,
         seed=config.seed,
         sigma_p=config.sigma_p,
         sigma_v=config.sigma_v,
         radius=config.radius,
         n_cal=config.n_cal,
         scenario=config.scenario,
+        chunk_trials=chunk,
         on_chunk=progress,
         marginals=config.marginals,
         dependence=config.dependence,
         temporal_phi=config.temporal_phi,
+        engine=config.engine,
     )
-    if config.engine == "pymunk":
-        outcomes = run_world_batch(conditions, config.trials, **kwargs)
-    else:
-        outcomes = run_batch(conditions, config.trials, chunk_trials=config.chunk_trials, **kwargs)
     return ClosedLoopResult(conditions, outcomes)
 
 
@@ -181,3 +249,61 @@ def trials_table(config: ClosedLoopConfig, result: ClosedLoopResult):
         columns["interface"].tolist(), type=pa.dictionary(pa.int32(), pa.string())
     )
     return pa.table(columns)
+
+
+def contrasts(config: ClosedLoopConfig, result: ClosedLoopResult, reference: str) -> list[dict]:
+    """Paired (matched-trial) differences of every interface from `reference`.
+
+    Per (rho, alpha, interface): the mean stop-step difference and its paired standard
+    error, the collision counts and the collision ratio with its delta-method standard
+    error, sd(log ratio) = sqrt(1/a + 1/b - 2 n11 / (a b)) for matched binary outcomes.
+    """
+    by_condition = {
+        (c.rho, c.interface, c.alpha): o
+        for c, o in zip(result.conditions, result.outcomes, strict=True)
+    }
+    rows = []
+    for rho in config.rho:
+        for alpha in config.alpha:
+            ref = by_condition.get((rho, reference, alpha))
+            if ref is None:
+                continue
+            for name in config.interfaces:
+                if name == reference:
+                    continue
+                o = by_condition[(rho, name, alpha)]
+                diff = o.stop_steps.astype(float) - ref.stop_steps.astype(float)
+                a = int(np.count_nonzero(o.collided))
+                b = int(np.count_nonzero(ref.collided))
+                both = int(np.count_nonzero(o.collided & ref.collided))
+                ratio = a / b if b else float("nan")
+                if a and b:
+                    ratio_se = ratio * float(np.sqrt(max(1 / a + 1 / b - 2 * both / (a * b), 0)))
+                else:
+                    ratio_se = float("nan")
+                rows.append(
+                    {
+                        "rho": rho,
+                        "alpha": alpha,
+                        "interface": name,
+                        "reference": reference,
+                        "stop_steps_difference": float(np.mean(diff)),
+                        "stop_steps_difference_se": metrics.mean_standard_error(diff),
+                        "collisions": a,
+                        "reference_collisions": b,
+                        "both_collided": both,
+                        "collision_ratio": ratio,
+                        "collision_ratio_se": ratio_se,
+                    }
+                )
+    return rows
+
+
+def collided_indices(config, result) -> dict[tuple[float, float], np.ndarray]:
+    """(rho, alpha) -> sorted trial indices that collided under any interface."""
+    out: dict[tuple[float, float], np.ndarray] = {}
+    for condition, outcomes in zip(result.conditions, result.outcomes, strict=True):
+        key = (condition.rho, condition.alpha)
+        hit = np.asarray(outcomes.collided, dtype=bool)
+        out[key] = out[key] | hit if key in out else hit.copy()
+    return {key: np.flatnonzero(hit) for key, hit in out.items()}

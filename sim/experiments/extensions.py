@@ -13,8 +13,10 @@ import numpy as np
 from scipy.special import betaincinv
 
 from estimators import MarginalReport
-from estimators.dependence import GaussianErrorLaw
-from estimators.interfaces import Evidence, conformal_rank, make_interface
+from estimators.interfaces import Evidence, make_interface
+from estimators.laws import GaussianErrorLaw
+from estimators.predictions import conformal_rank
+from sim.experiments import parameters as p
 from sim.experiments.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.io.formats import fixed, percent, to_csv, to_table
@@ -30,13 +32,13 @@ BUDGET_BOUNDS = (0.0, 0.3, 0.6, 0.9, 1.0)
 class ExtensionsConfig:
     """Parameters of the extension studies (the paper's model unless said otherwise)."""
 
-    seed: int = 20260719
-    sigma_p: float = 0.30  # [m]
-    sigma_v: float = 0.20  # [m/s]
+    seed: int = p.SEED.value
+    sigma_p: float = p.SIGMA_P.value  # [m]
+    sigma_v: float = p.SIGMA_V.value  # [m/s]
     horizon: float = 3.0  # [s]
     dependence_rho: float = 0.6  # reachable by every copula listed, both tails
     dependence_samples: int = 100_000
-    n_cal: int = 1000  # calibration samples of the empirical and conformal interfaces
+    n_cal: int = p.N_CAL.value  # calibration samples of the empirical and conformal
     dependence_interfaces: tuple[str, ...] = ("independence", "oracle", "empirical", "conformal")
     levels: tuple[str, ...] = ("0.5", "0.8", "0.95")
     map_horizons: tuple[float, ...] = tuple(np.round(np.linspace(-4.0, 4.0, 33), 2).tolist())

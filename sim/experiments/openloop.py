@@ -13,28 +13,57 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-from estimators.dependence import make_error_law
+from estimators.composition import composed_error
+from estimators.predictions import GaussianPrediction
+from sim.experiments import parameters as p
 from sim.model.deployment import deploy_interface
 from sim.model.randomness import Stream, generator
+from sim.options import Option, config_fields
 from sim.stats import metrics
+
+OPTIONS: tuple[Option, ...] = (
+    p.RHO,
+    p.INTERFACE,
+    p.SIGMA_P,
+    p.SIGMA_V,
+    p.HORIZON,
+    Option("samples", "300000", "held-out samples", kind=int, lo=2, hi=p.MAX_SAMPLES),
+    p.N_CAL,
+    Option(
+        "levels",
+        "0.5,0.8,0.9,0.95",
+        "nominal coverage levels",
+        many=True,
+        levels=True,
+        lo=0.0,
+        hi=1.0,
+        lo_open=True,
+        hi_open=True,
+    ),
+    p.SEED,
+    p.RADIUS,
+    p.MARGINALS,
+    p.DEPENDENCE,
+)
+_DEFAULT = {o.key: o.value for o in OPTIONS}
 
 
 @dataclass(frozen=True)
-class OpenLoopConfig:
-    """Parameters of the open-loop evaluation."""
+class OpenLoopConfig(p.ErrorModel):
+    """Parameters of the open-loop evaluation (defaults: `OPTIONS`)."""
 
-    rho: tuple[float, ...] = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
-    interfaces: tuple[str, ...] = ("independence", "empirical", "oracle", "robust")
-    sigma_p: float = 0.30  # [m]
-    sigma_v: float = 0.20  # [m/s]
-    horizon: tuple[float, ...] = (3.0,)  # prediction horizons h [s]
-    samples: int = 300_000  # held-out samples per condition
-    n_cal: int = 1000  # calibration samples of the empirical and conformal interfaces
-    levels: tuple[str, ...] = ("0.5", "0.8", "0.9", "0.95")  # nominal levels, as written
-    seed: int = 20260719
-    radius: float = 0.50  # conflict radius [m]
-    marginals: str = "gaussian"  # marginal law of each module's error
-    dependence: str = "gaussian"  # copula coupling the two errors
+    rho: tuple[float, ...] = _DEFAULT["rho"]
+    interfaces: tuple[str, ...] = _DEFAULT["interface"]
+    sigma_p: float = _DEFAULT["sigma_p"]  # [m]
+    sigma_v: float = _DEFAULT["sigma_v"]  # [m/s]
+    horizon: tuple[float, ...] = _DEFAULT["horizon"]  # prediction horizons h [s]
+    samples: int = _DEFAULT["samples"]  # held-out samples per condition
+    n_cal: int = _DEFAULT["n_cal"]  # calibration samples of the empirical and conformal
+    levels: tuple[str, ...] = _DEFAULT["levels"]  # nominal levels, as written
+    seed: int = _DEFAULT["seed"]
+    radius: float = _DEFAULT["radius"]  # conflict radius [m]
+    marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
+    dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
     query_half_range: float = 3.0  # predicted means m ~ U[-r, r] [m]
     ece_bins: int = 15
     component_level: float = 0.95
@@ -42,6 +71,12 @@ class OpenLoopConfig:
     def __post_init__(self) -> None:
         if isinstance(self.horizon, int | float):
             object.__setattr__(self, "horizon", (float(self.horizon),))
+
+
+def config_from(values: dict) -> OpenLoopConfig:
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
+    p.check_error_model(values)
+    return OpenLoopConfig(**config_fields(OPTIONS, values))
 
 
 @dataclass(frozen=True)
@@ -73,11 +108,7 @@ class ComposedSamples:
 def composed_samples(law, horizon: float, samples: OpenLoopSamples, radius: float):
     """The composed errors and conflict events of `law` at `horizon` on the matched draws."""
     e_p, e_v = law.from_standard_normals(samples.z[0], samples.z[1])
-    e_h = e_p + horizon * e_v
-    # A degenerate law (|rho| = 1 at h = -rho sigma_p / sigma_v) has e_h = 0 exactly; the
-    # sum above leaves rounding noise of a few ulps of its terms, which is set back to 0.
-    rounding = 8.0 * np.finfo(float).eps * (np.abs(e_p) + np.abs(horizon * e_v))
-    e_h = np.where(np.abs(e_h) <= rounding, 0.0, e_h)
+    e_h = composed_error(e_p, e_v, horizon)
     # the true future is p_h = m - e_h for a predicted mean m
     event = np.abs(samples.means - e_h) <= radius
     return ComposedSamples(e_p, e_v, e_h, samples.means, event)
@@ -91,7 +122,7 @@ def conflict_risk_at_queries(interface, horizon: float, means: np.ndarray, radiu
 
 def evaluate_condition(config: OpenLoopConfig, rho: float, horizon: float, samples) -> list[dict]:
     """Result rows of every interface at one (rho, horizon)."""
-    law = make_error_law(config.sigma_p, config.sigma_v, rho, config.marginals, config.dependence)
+    law = config.error_law(rho)
     data = composed_samples(law, horizon, samples, config.radius)
     abs_e_h = np.abs(data.e_h)
     true_std = float(np.sqrt(max(float(law.composed_variance(horizon)), 0.0)))
@@ -154,3 +185,97 @@ def run_openloop(config: OpenLoopConfig) -> list[dict]:
         for h in config.horizon
         for row in evaluate_condition(config, rho, h, samples)
     ]
+
+
+# ----------------------------------------------------------------------------- details
+
+
+def openloop_details(config: OpenLoopConfig, rho: float, samples: OpenLoopSamples) -> dict:
+    """What the open-loop rows leave out, from the same draws as `run_openloop`.
+
+    Per interface: the Monte Carlo standard errors of NLL, Brier score and ECE, and the
+    reliability curve of the conflict risk; per module: the component coverage at every
+    level. The composed errors, conflict events and risks come from `sim.experiments.openloop`'s own
+    `composed_samples` and `conflict_risk_at_queries`, so the Brier score and ECE
+    recomputed here equal the rows' bit for bit (a test checks this).
+
+    Returns:
+        {"components": {module: {level: coverage}}, "interfaces": {name: {...}}}.
+    """
+    law = config.error_law(rho)
+    h = config.horizon[0]
+    data = composed_samples(law, h, samples, config.radius)
+    components = {"position": {}, "velocity": {}}
+    for lv in config.levels:
+        half_p, half_v = law.marginal_half_width(float(lv))
+        components["position"][lv] = float(np.mean(np.abs(data.e_p) <= half_p))
+        components["velocity"][lv] = float(np.mean(np.abs(data.e_v) <= half_v))
+    out = {}
+    for name in config.interfaces:
+        interface = deploy_interface(name, law, config.seed, config.n_cal)
+        at_zero = interface.predict(np.zeros(1), np.zeros(1), h)
+        nll_terms = np.asarray(at_zero.nll(data.e_h), dtype=float)
+        risk = conflict_risk_at_queries(interface, h, data.means, config.radius)
+        squared = (risk - data.event) ** 2
+        counts, mean_risk, event_rate = metrics.reliability_curve(risk, data.event, config.ece_bins)
+        out[interface.name] = {
+            "nll_se": metrics.mean_standard_error(nll_terms),
+            "brier": metrics.brier_score(risk, data.event),
+            "brier_se": metrics.mean_standard_error(squared),
+            "ece": metrics.expected_calibration_error(risk, data.event, config.ece_bins),
+            "ece_se": _ece_se(risk, data.event, config.ece_bins),
+            "reliability": {
+                "counts": counts.astype(int).tolist(),
+                "mean_risk": mean_risk.tolist(),
+                "event_rate": event_rate.tolist(),
+            },
+            "samples": int(data.e_h.size),
+        }
+    return {"components": components, "interfaces": out}
+
+
+def variance_response(
+    config: OpenLoopConfig, rho: float, samples: OpenLoopSamples, ratios: tuple[float, ...]
+) -> list[dict]:
+    """Open-loop metrics of N(m, r s_true^2) for each variance ratio r, on the same draws.
+
+    Returns:
+        Rows {rho, ratio, coverage (at component_level), nll, brier, ece}.
+    """
+    law = config.error_law(rho)
+    h = config.horizon[0]
+    data = composed_samples(law, h, samples, config.radius)
+    true_var = float(law.composed_variance(h))
+    z = metrics.central_quantile(config.component_level)
+    rows = []
+    for ratio in ratios:
+        var = ratio * true_var
+        risk = GaussianPrediction(mean=data.means, variance=var).probability_within(config.radius)
+        rows.append(
+            {
+                "rho": rho,
+                "ratio": ratio,
+                "coverage": float(np.mean(np.abs(data.e_h) <= z * np.sqrt(var))),
+                "nll": metrics.gaussian_nll(data.e_h, var),
+                "brier": metrics.brier_score(risk, data.event),
+                "ece": metrics.expected_calibration_error(risk, data.event, config.ece_bins),
+            }
+        )
+    return rows
+
+
+def _ece_se(risk: np.ndarray, event: np.ndarray, bins: int) -> float:
+    """Plug-in standard error of the ECE: sqrt(sum_b n_b var_b(c - q)) / N.
+
+    Treats each bin's mean gap as an independent sample mean and ignores the bias of
+    |.| near zero, so it describes the spread of a calibrated model's ECE only roughly.
+    """
+    q = np.asarray(risk, dtype=float)
+    d = np.asarray(event, dtype=float) - q
+    index = np.minimum((q * bins).astype(np.intp), bins - 1)
+    n_b = np.bincount(index, minlength=bins).astype(float)
+    s1 = np.bincount(index, weights=d, minlength=bins)
+    s2 = np.bincount(index, weights=d * d, minlength=bins)
+    full = n_b > 0
+    within = s2[full] - s1[full] ** 2 / n_b[full]  # n_b var_b
+    return float(np.sqrt(np.sum(np.maximum(within, 0.0))) / q.size)

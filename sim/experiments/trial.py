@@ -1,16 +1,174 @@
-"""Replay of one trial by its index, under one or several interfaces on the same world."""
+"""One trial replayed by its index, under one or several interfaces on the same world.
+
+`replay_trial` runs trial `index` of a batch in the pymunk world (the reference engine)
+and keeps every step: the replay is data, which the command line prints and viz records.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass, field, replace
+
+import numpy as np
 
 from estimators import Interface
-from estimators.dependence import TemporalDependence, make_error_law
-from planners import CrossingController
-from sim.engines.world import TrialRun, run_trial
-from sim.model.deployment import deploy_interface
+from sim.engines import step_rule
+from sim.engines.step import Step
+from sim.engines.world import OneTrial, run_world_trial
+from sim.errors import UsageError
+from sim.experiments import parameters as p
+from sim.model.deployment import Condition
+from sim.model.outcomes import TrialOutcomes
 from sim.model.randomness import TrialDraws
-from sim.model.scenario import CrossingScenario
+from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
+from sim.options import Option, config_fields
+
+OPTIONS: tuple[Option, ...] = (
+    p.RHO.with_default("0.9", "error correlation"),
+    Option(
+        "interface",
+        "all",
+        "an interface, a list, or all (the paper's four)",
+        kind=str,
+        many=True,
+        parse=p.INTERFACE.parse,
+        field="interfaces",
+        expand={"all": p.PAPER_INTERFACES},
+    ),
+    Option("alpha", "0.05", "risk threshold", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+    Option("index", "0", "trial index in the batch", kind=int),
+    p.TRIALS.with_default("30000", "batch size the index belongs to"),
+    p.SEED,
+    p.RADIUS,
+    p.SIGMA_P,
+    p.SIGMA_V,
+    p.N_CAL,
+    dataclasses.replace(p.MAX_STEPS_OPTION, field=None),  # a field of TrialConfig
+    p.MARGINALS,
+    p.DEPENDENCE,
+    p.TEMPORAL_PHI,
+)
+_DEFAULT = {o.key: o.value for o in OPTIONS}
+
+
+@dataclass(frozen=True)
+class TrialConfig(p.ErrorModel):
+    """Which trial to replay and under what (defaults: `OPTIONS`)."""
+
+    rho: float = _DEFAULT["rho"][0]
+    interfaces: tuple[str, ...] = _DEFAULT["interface"]
+    alpha: float = _DEFAULT["alpha"]
+    index: int = _DEFAULT["index"]  # trial index within the batch
+    trials: int = _DEFAULT["trials"]  # the batch the index belongs to
+    seed: int = _DEFAULT["seed"]
+    radius: float = _DEFAULT["radius"]  # conflict radius [m]
+    sigma_p: float = _DEFAULT["sigma_p"]  # [m]
+    sigma_v: float = _DEFAULT["sigma_v"]  # [m/s]
+    n_cal: int = _DEFAULT["n_cal"]
+    max_steps: int = _DEFAULT["max_steps"]  # steps before a timeout
+    marginals: str = _DEFAULT["marginals"]
+    dependence: str = _DEFAULT["dependence"]
+    temporal_phi: float = _DEFAULT["temporal_phi"]
+
+    @property
+    def scenario(self) -> CrossingScenario:
+        return replace(PAPER_SCENARIO, max_steps=self.max_steps)
+
+    @classmethod
+    def of_closedloop(cls, config, *, rho: float, alpha: float, index: int) -> TrialConfig:
+        """Trial `index` of a closed-loop batch (a `ClosedLoopConfig`) at (rho, alpha)."""
+        return cls(
+            rho=rho,
+            interfaces=tuple(config.interfaces),
+            alpha=alpha,
+            index=index,
+            trials=config.trials,
+            seed=config.seed,
+            radius=config.radius,
+            sigma_p=config.sigma_p,
+            sigma_v=config.sigma_v,
+            n_cal=config.n_cal,
+            max_steps=config.scenario.max_steps,
+            marginals=config.marginals,
+            dependence=config.dependence,
+            temporal_phi=config.temporal_phi,
+        )
+
+
+def config_from(values: dict) -> TrialConfig:
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
+    if len(values["rho"]) != 1:
+        raise UsageError("--rho: trial takes a single value")
+    if not 0 <= values["index"] < values["trials"]:
+        raise UsageError(
+            f"--index: {values['index']} is outside [0, {values['trials']}) (the batch's trials)"
+        )
+    p.check_error_model(values)
+    fields = config_fields(OPTIONS, values)
+    fields.update(rho=values["rho"][0])
+    return TrialConfig(**fields)
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """Everything one step of one trial computed, for tables and recordings.
+
+    Positions are at the start of the step (before the move) unless named `_after`.
+    """
+
+    step: int
+    t: float  # time at the start of the step [s]
+    robot_x: float  # [m]
+    obstacle_y: float  # [m]
+    e_p: float  # position error this step [m]
+    e_v: float  # velocity error this step [m/s]
+    y_hat: float  # published obstacle position [m]
+    v_hat: float  # published obstacle velocity [m/s]
+    tau: float  # time to crossing, the prediction horizon [s]
+    pred_mean: float  # predicted obstacle position at the crossing [m]
+    pred_std: float  # its standard deviation under the interface [m]
+    risk: float  # conflict risk q
+    go: bool
+    robot_x_after: float  # [m]
+    obstacle_y_after: float  # [m]
+    collided: bool  # overlap after the move (discrete)
+    swept_collided: bool  # overlap at some instant of the step
+
+    @classmethod
+    def of(cls, step: Step, dt: float) -> StepRecord:
+        """The record of a one-trial `Step`."""
+        return cls(
+            step=step.k,
+            t=round(step.k * dt, 9),
+            robot_x=float(step.robot_x[0]),
+            obstacle_y=float(step.obstacle_y[0]),
+            e_p=float(step.e_p[0]),
+            e_v=float(step.e_v[0]),
+            y_hat=float(step.y_hat[0]),
+            v_hat=float(step.v_hat[0]),
+            tau=float(step.tau[0]),
+            pred_mean=float(step.prediction.mean[0]),
+            pred_std=float(step.prediction.std[0]),
+            risk=float(step.risk[0]),
+            go=bool(step.go[0]),
+            robot_x_after=float(step.robot_x_after[0]),
+            obstacle_y_after=float(step.obstacle_y_after[0]),
+            collided=bool(step.collided[0]),
+            swept_collided=bool(step.swept_collided[0]),
+        )
+
+
+@dataclass
+class TrialRun:
+    """One trial under one interface: its steps and its outcome."""
+
+    interface: str
+    steps: list[StepRecord] = field(default_factory=list)
+    outcome: TrialOutcomes | None = None
+
+    def column(self, name: str, dtype=float) -> np.ndarray:
+        """One field of every step, as an array."""
+        return np.array([getattr(s, name) for s in self.steps], dtype=dtype)
 
 
 @dataclass
@@ -18,79 +176,76 @@ class TrialReplay:
     """One matched world and its run under each interface.
 
     Attributes:
-        index: Trial index within the batch.
-        seed: Root seed.
+        config: What was replayed.
+        scenario: Geometry and limits of the world.
         law: Joint law of the estimator errors.
-        alpha: Risk threshold.
-        radius: Conflict radius [m].
-        scenario: Geometry and limits.
         obstacle_y0: Obstacle start position [m].
         obstacle_speed: Obstacle speed [m/s].
         runs: Interface name -> its run (steps and outcome).
         interfaces: Interface name -> the deployed interface.
     """
 
-    index: int
-    seed: int
-    law: object
-    alpha: float
-    radius: float
+    config: TrialConfig
     scenario: CrossingScenario
+    law: object
     obstacle_y0: float
     obstacle_speed: float
     runs: dict[str, TrialRun] = field(default_factory=dict)
     interfaces: dict[str, Interface] = field(default_factory=dict)
 
+    @property
+    def index(self) -> int:
+        return self.config.index
 
-def replay_trial(
-    index: int,
-    *,
-    rho: float,
-    interfaces: list[str],
-    alpha: float,
-    seed: int,
-    radius: float,
-    sigma_p: float,
-    sigma_v: float,
-    n_cal: int,
-    scenario: CrossingScenario,
-    marginals: str = "gaussian",
-    dependence: str = "gaussian",
-    temporal_phi: float = 0.0,
-) -> TrialReplay:
-    """Run trial `index` of a batch in the pymunk world under each interface."""
-    draws = TrialDraws(seed, index, index + 1, scenario)
-    law = make_error_law(sigma_p, sigma_v, rho, marginals, dependence)
-    temporal = TemporalDependence(temporal_phi)
-    controller = CrossingController(
-        alpha=alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
-    )
+    @property
+    def seed(self) -> int:
+        return self.config.seed
 
-    def normals(k):
-        z = draws.normals(k)
-        return z[0, 0], z[1, 0]
+    @property
+    def alpha(self) -> float:
+        return self.config.alpha
 
+    @property
+    def radius(self) -> float:
+        return self.config.radius
+
+
+def replay_trial(config: TrialConfig, scenario: CrossingScenario | None = None) -> TrialReplay:
+    """Run trial `config.index` of its batch in the pymunk world under each interface.
+
+    Args:
+        scenario: The world's geometry and limits (default: the paper's, with the config's
+            max_steps).
+    """
+    scenario = config.scenario if scenario is None else scenario
+    draws = OneTrial(TrialDraws(config.seed, config.index, config.index + 1, scenario), 0)
+    law = config.error_law(config.rho)
     replay = TrialReplay(
-        index=index,
-        seed=seed,
-        law=law,
-        alpha=alpha,
-        radius=radius,
+        config=config,
         scenario=scenario,
+        law=law,
         obstacle_y0=float(draws.obstacle_y0[0]),
         obstacle_speed=float(draws.obstacle_speed[0]),
     )
-    for name in interfaces:
-        interface = deploy_interface(name, law, seed, n_cal)
-        replay.interfaces[interface.name] = interface
-        replay.runs[interface.name] = run_trial(
-            replay.obstacle_y0,
-            replay.obstacle_speed,
-            normals,
-            law,
-            interface,
-            controller,
-            scenario,
-            temporal,
+    for name in config.interfaces:
+        rule = step_rule(
+            Condition(config.rho, name, config.alpha),
+            seed=config.seed,
+            sigma_p=config.sigma_p,
+            sigma_v=config.sigma_v,
+            radius=config.radius,
+            n_cal=config.n_cal,
+            scenario=scenario,
+            marginals=config.marginals,
+            dependence=config.dependence,
+            temporal_phi=config.temporal_phi,
         )
+        run = TrialRun(interface=rule.interface.name)
+
+        def record(step: Step, run=run) -> None:
+            run.steps.append(StepRecord.of(step, scenario.dt))
+
+        run.outcome = run_world_trial(draws, rule, scenario, on_step=record)
+        replay.interfaces[run.interface] = rule.interface
+        replay.runs[run.interface] = run
     return replay

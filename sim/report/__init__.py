@@ -408,7 +408,7 @@ def render_comparison(results: dict) -> dict[str, str]:
 
 def render_run_directory(run_dir) -> dict[str, str]:
     """The tables and report of a paper run directory, rendered again from its results.json."""
-    from sim.experiments.paper import load_results
+    from sim.io.results import load_results
 
     results = load_results(Path(run_dir))
     return {**render_tables(results), **render_comparison(results)}

@@ -88,3 +88,9 @@ def expected_calibration_error(risk: np.ndarray, event: np.ndarray, bins: int = 
 def binomial_se(p: float, n: int) -> float:
     """Standard error sqrt(p (1 - p) / n) of an observed fraction."""
     return float(np.sqrt(max(p * (1.0 - p), 0.0) / n)) if n > 0 else float("nan")
+
+
+def mean_standard_error(values: np.ndarray) -> float:
+    """Standard error of a sample mean: sd (ddof = 1) / sqrt(n)."""
+    values = np.asarray(values)
+    return float(np.std(values, ddof=1) / np.sqrt(values.size))

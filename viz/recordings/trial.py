@@ -30,7 +30,6 @@ The viz package only reads the runs; every number comes from the step records.
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -497,74 +496,3 @@ def trial_blueprint(names: list[str], replay) -> rrb.Blueprint:
 
 
 # ----------------------------------------------------------------------------- failures
-
-
-def failure_file_name(rho: float, alpha: float, index: int, trials: int) -> str:
-    """Relative path of a recorded collision.
-
-    E.g. recordings/collision_rho+0.9_alpha0.05_trial00123.rrd (at least 5 digits).
-    """
-    digits = max(5, len(str(max(trials - 1, 0))))
-    return f"recordings/collision_rho{rho:+g}_alpha{alpha:g}_trial{index:0{digits}d}.rrd"
-
-
-def collided_indices(config, result) -> dict[tuple[float, float], np.ndarray]:
-    """(rho, alpha) -> sorted trial indices that collided under any interface."""
-    out: dict[tuple[float, float], np.ndarray] = {}
-    for condition, outcomes in zip(result.conditions, result.outcomes, strict=True):
-        key = (condition.rho, condition.alpha)
-        hit = np.asarray(outcomes.collided, dtype=bool)
-        out[key] = out[key] | hit if key in out else hit.copy()
-    return {key: np.flatnonzero(hit) for key, hit in out.items()}
-
-
-def record_failures(run, config, result, n: int) -> list[tuple[int, str]]:
-    """Record the first `n` collided trials of each (rho, alpha), under every interface.
-
-    Each trial is replayed in the pymunk world on its matched world (one recording holding
-    all interfaces of the config) and written under run.path / recordings/.
-
-    Args:
-        run: The `sim.io.rundir.RunDirectory` being written.
-        config: The `sim.experiments.closedloop.ClosedLoopConfig` of the batch.
-        result: Its `sim.experiments.closedloop.ClosedLoopResult`.
-        n: Trials to record per (rho, alpha).
-
-    Returns:
-        (trial index, path relative to the run directory) of every recording written.
-    """
-    from sim.experiments.trial import replay_trial
-
-    listed: list[tuple[int, str]] = []
-    if n <= 0:
-        return listed
-    for (rho, alpha), indices in collided_indices(config, result).items():
-        for index in indices[:n]:
-            index = int(index)
-            replay = replay_trial(
-                index,
-                rho=rho,
-                interfaces=list(config.interfaces),
-                alpha=alpha,
-                seed=config.seed,
-                radius=config.radius,
-                sigma_p=config.sigma_p,
-                sigma_v=config.sigma_v,
-                n_cal=config.n_cal,
-                scenario=config.scenario,
-                marginals=config.marginals,
-                dependence=config.dependence,
-                temporal_phi=config.temporal_phi,
-            )
-            if not any(bool(r.outcome.collided[0]) for r in replay.runs.values()):
-                warnings.warn(
-                    f"trial {index} (rho {rho:+g}, alpha {alpha:g}) collided in the batch "
-                    "but not in its pymunk replay",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-            name = failure_file_name(rho, alpha, index, config.trials)
-            record_trial(run.file(name), replay)
-            run.add(name)
-            listed.append((index, name))
-    return listed

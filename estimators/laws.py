@@ -2,6 +2,9 @@
 
 Dependence is a value of its own, not state hidden on a module: the same marginals can be
 coupled with any correlation, and that coupling is what the marginal reports leave out.
+`make_error_law` builds the law named on the command line: the paper's bivariate normal
+(`GaussianErrorLaw`) or other marginals coupled by a copula (`estimators.copulas`).
+Errors may also be dependent across steps (`TemporalDependence`).
 """
 
 from __future__ import annotations
@@ -11,26 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtri
 
-# Relative rounding of e_p + h e_v (two products and a sum, a few ulps each) [fraction]
-ROUNDING = 8.0 * np.finfo(float).eps
-
-
-def correlated_sum_variance(sigma_p, sigma_v, rho, horizon) -> np.ndarray:
-    """Var(e_p + h e_v) = sigma_p^2 + h^2 sigma_v^2 + 2 h rho sigma_p sigma_v [m^2].
-
-    At |rho| = 1 the law is degenerate at h = -rho sigma_p / sigma_v, where the sum cancels:
-    its rounding (a few ulps of sigma_p^2, of either sign) is set to exactly 0 whenever the
-    composed error e_h = (sigma_p + h rho sigma_v) z1 is itself within rounding of 0, as the
-    samples of such a law are (`sim.experiments.openloop.composed_samples`). A zero variance is what
-    makes the coverage of a degenerate law 1 and its NLL -inf, not a level set by noise.
-    """
-    h = np.asarray(horizon, dtype=float)
-    sp, sv = sigma_p, sigma_v
-    variance = np.maximum(sp * sp + h * h * sv * sv + 2.0 * h * rho * sp * sv, 0.0)
-    if abs(rho) == 1.0:
-        residual = np.abs(sp + h * rho * sv)
-        variance = np.where(residual <= ROUNDING * (sp + np.abs(h) * sv), 0.0, variance)
-    return variance
+from estimators.composition import correlated_sum_variance
+from estimators.copulas import CopulaErrorLaw, parse_copula, parse_marginal
 
 
 @dataclass(frozen=True)
@@ -113,8 +98,6 @@ def make_error_law(
     Raises:
         ValueError: an unknown name, a bad parameter, or a rho the copula cannot reach.
     """
-    from estimators.copulas import CopulaErrorLaw, parse_copula, parse_marginal
-
     marginal, copula = parse_marginal(marginals), parse_copula(dependence)
     if marginal.kind == "gaussian" and copula.kind == "gaussian":
         return GaussianErrorLaw(sigma_p, sigma_v, rho)

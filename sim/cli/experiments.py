@@ -1,0 +1,132 @@
+"""`composim openloop`, `composim calibration` and `composim closedloop`."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import asdict
+
+from sim import options as opt
+from sim.cli.columns import CALIBRATION_COLUMNS, CLOSEDLOOP_COLUMNS, openloop_columns
+from sim.cli.common import (
+    check_format,
+    config_of,
+    emit,
+    log,
+    open_run,
+    progress,
+    rrd_path,
+    write_summaries,
+)
+from sim.errors import UsageError
+from sim.experiments import calibration, closedloop, openloop
+
+
+def cmd_openloop(args) -> int:
+    check_format(args)
+    config = config_of(args, openloop.OPTIONS, openloop.config_from)
+    rrd = rrd_path(args)
+    run = open_run(args, "openloop", asdict(config))
+    t0 = time.perf_counter()
+    rows = openloop.run_openloop(config)
+    log(f"openloop: {len(rows)} rows in {time.perf_counter() - t0:.2f} s")
+    document = {"config": asdict(config), "rows": rows}
+    emit(args, document, openloop_columns(config))
+    if rrd is not None:
+        from viz.recordings.batch import record_openloop
+
+        record_openloop(rrd, config, rows)
+    if run is not None:
+        write_summaries(run, rows, openloop_columns(config))
+        run.timing("openloop", time.perf_counter() - t0)
+        run.finish()
+    return 0
+
+
+def cmd_calibration(args) -> int:
+    check_format(args)
+    config = config_of(args, calibration.OPTIONS, calibration.config_from)
+    run = open_run(args, "calibration", asdict(config))
+    t0 = time.perf_counter()
+    rows = calibration.run_calibration_study(config)
+    log(f"calibration: {len(rows)} rows in {time.perf_counter() - t0:.2f} s")
+    emit(args, {"config": asdict(config), "rows": rows}, CALIBRATION_COLUMNS)
+    if run is not None:
+        write_summaries(run, rows, CALIBRATION_COLUMNS)
+        run.timing("calibration", time.perf_counter() - t0)
+        run.finish()
+    return 0
+
+
+def cmd_closedloop(args) -> int:
+    check_format(args)
+    config = config_of(args, closedloop.OPTIONS, closedloop.config_from)
+    n_record = opt.number("--record-collisions", args.record_collisions, lo=0, kind=int)
+    if n_record and not args.out:
+        raise UsageError("--record-collisions needs --out DIR (recordings go to DIR/recordings/)")
+    rrd = rrd_path(args)
+    run = open_run(args, "closedloop", config.as_dict())
+    t0 = time.perf_counter()
+    result = closedloop.run_closedloop(config, progress=progress("closedloop", config.trials))
+    elapsed = time.perf_counter() - t0
+    n_runs = config.trials * len(result.conditions)
+    log(f"closedloop: {n_runs} trial-conditions in {elapsed:.2f} s ({config.engine} engine)")
+    document = closedloop.closedloop_document(config, result)
+    emit(args, document, CLOSEDLOOP_COLUMNS)
+    if rrd is not None:
+        from viz.recordings.batch import record_closedloop
+
+        record_closedloop(rrd, config, document["rows"])
+    if run is not None:
+        run.write_parquet("trials.parquet", closedloop.trials_table(config, result))
+        run.timing("closedloop", elapsed)
+        extra = ""
+        if n_record:
+            listed = record_collisions(run, config, result, n_record)
+            extra = "\n## Recorded collisions\n\n" + (
+                "\n".join(f"- trial {k}: `{p}`" for k, p in listed) if listed else "none\n"
+            )
+        write_summaries(run, document["rows"], CLOSEDLOOP_COLUMNS, extra)
+        run.finish()
+    return 0
+
+
+def failure_file_name(rho: float, alpha: float, index: int, trials: int) -> str:
+    """Relative path of a recorded collision.
+
+    E.g. recordings/collision_rho+0.9_alpha0.05_trial00123.rrd (at least 5 digits).
+    """
+    digits = max(5, len(str(max(trials - 1, 0))))
+    return f"recordings/collision_rho{rho:+g}_alpha{alpha:g}_trial{index:0{digits}d}.rrd"
+
+
+def record_collisions(run, config, result, n: int) -> list[tuple[int, str]]:
+    """Replay and record the first `n` collided trials of each (rho, alpha).
+
+    A trial is listed when any interface collided in it; it is replayed in the pymunk world
+    under every interface of the config (one recording holding them all) and written under
+    the run directory's recordings/.
+
+    Returns:
+        (trial index, path relative to the run directory) of every recording written.
+    """
+    from sim.experiments.trial import TrialConfig, replay_trial
+    from viz.recordings.trial import record_trial
+
+    listed = []
+    for (rho, alpha), indices in closedloop.collided_indices(config, result).items():
+        for index in indices[:n]:
+            trial = TrialConfig.of_closedloop(config, rho=rho, alpha=alpha, index=int(index))
+            replay = replay_trial(trial)
+            if not any(bool(r.outcome.collided[0]) for r in replay.runs.values()):
+                warnings.warn(
+                    f"trial {index} (rho {rho:+g}, alpha {alpha:g}) collided in the batch "
+                    "but not in its pymunk replay",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            name = failure_file_name(rho, alpha, int(index), config.trials)
+            record_trial(run.file(name), replay)
+            run.add(name)
+            listed.append((int(index), name))
+    return listed

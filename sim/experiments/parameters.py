@@ -1,0 +1,124 @@
+"""The parameters the experiments share, each declared once (name, default, range, help).
+
+Each experiment's option table (`OPTIONS` in its module) takes these, with its own default
+where it differs (e.g. the correlations it runs by default). The bounds keep sizes within
+memory and float64 arithmetic finite: beyond them a value is refused as bad input instead
+of failing, or returning NaN, after the work.
+"""
+
+from __future__ import annotations
+
+from estimators.copulas import parse_copula, parse_marginal
+from estimators.interfaces import INTERFACES, PAPER_INTERFACES, canonical_interface_name
+from estimators.laws import make_error_law
+from sim.errors import UsageError
+from sim.model.randomness import DEFAULT_SEED
+from sim.model.scenario import PAPER_SCENARIO
+from sim.options import Option
+
+PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
+
+MAX_TRIALS = 10**9  # trials per condition [trials]; outcomes are held in memory
+MAX_SAMPLES = 10**9  # held-out or test samples [samples]
+MAX_REPS = 10**6  # repetitions of the calibration study
+MAX_N_CAL = 10**8  # calibration samples
+SIGMA_RANGE = (1e-12, 1e12)  # error standard deviations [m, m/s]
+MAX_HORIZON = 1e6  # |h| [s]
+MAX_RADIUS = 1e12  # conflict radius [m]
+MAX_STEPS = 100_000  # steps before a timeout [steps]
+
+
+def _marginal_name(text: str) -> str:
+    parse_marginal(text)
+    return text.strip()
+
+
+def _copula_name(text: str) -> str:
+    parse_copula(text)
+    return text.strip()
+
+
+RHO = Option("rho", PAPER_RHO, "error correlations", many=True, lo=-1.0, hi=1.0)
+INTERFACE = Option(
+    "interface",
+    ",".join(PAPER_INTERFACES),
+    "interfaces: " + ", ".join(INTERFACES),
+    kind=str,
+    many=True,
+    parse=canonical_interface_name,
+    field="interfaces",
+)
+SIGMA_P = Option("sigma_p", "0.30", "position error std [m]", lo=SIGMA_RANGE[0], hi=SIGMA_RANGE[1])
+SIGMA_V = Option(
+    "sigma_v", "0.20", "velocity error std [m/s]", lo=SIGMA_RANGE[0], hi=SIGMA_RANGE[1]
+)
+MARGINALS = Option(
+    "marginals",
+    "gaussian",
+    "error marginals: gaussian|laplace|t:DF|uniform",
+    kind=str,
+    parse=_marginal_name,
+)
+DEPENDENCE = Option(
+    "dependence",
+    "gaussian",
+    "copula: gaussian|t:DF|clayton|gumbel|frank (its parameter is solved for --rho)",
+    kind=str,
+    parse=_copula_name,
+)
+TEMPORAL_PHI = Option(
+    "temporal_phi",
+    "0",
+    "AR(1) coefficient of the errors across steps",
+    lo=0.0,
+    hi=1.0,
+    hi_open=True,
+)
+SEED = Option("seed", str(DEFAULT_SEED), "root seed", kind=int, lo=0, hi=2**63 - 1)
+N_CAL = Option(
+    "n_cal",
+    "1000",
+    "calibration samples of empirical and conformal",
+    kind=int,
+    lo=3,
+    hi=MAX_N_CAL,
+)
+RADIUS = Option("radius", "0.50", "conflict radius [m]", lo=0.0, lo_open=True, hi=MAX_RADIUS)
+ALPHA = Option(
+    "alpha", "0.05", "risk thresholds", many=True, lo=0.0, hi=1.0, lo_open=True, hi_open=True
+)
+TRIALS = Option("trials", "30000", "matched trials per condition", kind=int, lo=1, hi=MAX_TRIALS)
+MAX_STEPS_OPTION = Option(
+    "max_steps",
+    str(PAPER_SCENARIO.max_steps),
+    "steps before a timeout",
+    kind=int,
+    lo=1,
+    hi=MAX_STEPS,
+    field="scenario.max_steps",
+)
+HORIZON = Option(
+    "horizon", "3.0", "prediction horizons h [s]", many=True, lo=-MAX_HORIZON, hi=MAX_HORIZON
+)
+
+ERROR_MODEL = (SIGMA_P, SIGMA_V, MARGINALS, DEPENDENCE)
+
+
+def check_error_model(values: dict) -> None:
+    """Refuse a copula that cannot reach one of the correlations (`--rho`), in one line."""
+    rhos = values["rho"] if isinstance(values["rho"], tuple) else (values["rho"],)
+    for rho in rhos:
+        try:
+            make_error_law(
+                values["sigma_p"], values["sigma_v"], rho, values["marginals"], values["dependence"]
+            )
+        except ValueError as exc:
+            raise UsageError(f"--rho: {exc}") from None
+
+
+class ErrorModel:
+    """The error law of a config with fields sigma_p, sigma_v, marginals and dependence."""
+
+    def error_law(self, rho: float):
+        """The joint law of the estimators' errors at correlation `rho`."""
+        return make_error_law(self.sigma_p, self.sigma_v, rho, self.marginals, self.dependence)

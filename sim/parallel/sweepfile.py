@@ -1,0 +1,360 @@
+"""Sweep files: a grid of one experiment's parameters, checked by that experiment's options.
+
+A sweep file (`runs/*.toml`) names an experiment, fixed `[params]`, a `[grid]` of lists and
+optional `[[zip]]` groups of lists that vary together. Grid points are the product of the
+axes in order: the `[grid]` keys as written, then any list-valued default that the file
+leaves unset (e.g. closed-loop `rho`), then the zip groups; the first axis varies slowest.
+Keys, kinds, defaults and valid ranges are the experiment's option table (`OPTIONS` of
+`sim.experiments.<experiment>`), and each point's config is built by the experiment's own
+`config_from`: a sweep accepts exactly what `composim <experiment>` accepts, one value per
+grid point.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import operator
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from sim.errors import UsageError
+from sim.experiments import calibration, closedloop, openloop
+from sim.io.rundir import to_toml
+from sim.options import INTEGER, NAME, NUMBER, Option, read_all
+
+TOP_LEVEL_KEYS = ("experiment", "params", "grid", "zip")
+
+
+# Each experiment's option table and config builder: the one source of keys and defaults.
+EXPERIMENT_OPTIONS = {
+    "openloop": (openloop.OPTIONS, openloop.config_from),
+    "closedloop": (closedloop.OPTIONS, closedloop.config_from),
+    "calibration": (calibration.OPTIONS, calibration.config_from),
+}
+EXPERIMENTS = ("openloop", "closedloop", "calibration")
+
+
+def parameters(experiment: str) -> tuple[Option, ...]:
+    """The options a sweep file may set for `experiment`, in column order."""
+    return tuple(o for o in EXPERIMENT_OPTIONS[experiment][0] if o.sweep)
+
+
+# Parameters of each experiment and how a sweep file spells their values.
+PARAMETERS: dict[str, dict[str, str]] = {
+    e: {o.key: o.sweep_kind for o in parameters(e)} for e in EXPERIMENTS
+}
+# Options the command line takes as lists: a sweep gives them one value per grid point.
+CONDITION_PARAMETERS = {e: tuple(o.key for o in parameters(e) if o.condition) for e in EXPERIMENTS}
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """One point of the grid: every parameter resolved, and the experiment's config.
+
+    Attributes:
+        index: Position in grid order.
+        params: Resolved value of every parameter of the experiment, in column order.
+        config: The single-condition ClosedLoopConfig, OpenLoopConfig or
+            CalibrationStudyConfig that `composim <experiment>` builds from these values.
+    """
+
+    index: int
+    params: dict
+    config: object
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A checked sweep file.
+
+    Attributes:
+        path: The sweep file.
+        experiment: openloop | closedloop | calibration.
+        resolved: The canonical resolved sweep (every default written): experiment, params,
+            grid and zip, as a sweep file would state them.
+        axes: Keys of each axis, in grid order (a zip group is one axis of several keys).
+        points: The grid points, in grid order.
+    """
+
+    path: Path
+    experiment: str
+    resolved: dict
+    axes: tuple[tuple[str, ...], ...]
+    points: tuple[GridPoint, ...]
+
+    @property
+    def varying(self) -> tuple[str, ...]:
+        """Keys of every axis with more than one value, in grid order."""
+        return tuple(k for keys in self.axes for k in keys)
+
+    def config_hash(self) -> str:
+        """sha256 of the resolved sweep and the composim version (what results depend on)."""
+        from sim import __version__
+
+        text = json.dumps({"composim": __version__, "sweep": self.resolved}, sort_keys=False)
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+    def config_toml(self) -> str:
+        """The resolved sweep as a sweep file (re-loading it gives the same sweep)."""
+        head = {k: self.resolved[k] for k in ("experiment", "params", "grid")}
+        text = to_toml(head)
+        for group in self.resolved["zip"]:
+            text += "\n[[zip]]\n" + to_toml(group)
+        return text
+
+
+@dataclass(frozen=True)
+class _Axis:
+    keys: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]  # command-line spellings, one tuple per value
+    label: str  # where the file sets it, for messages
+
+
+def load_sweep(path: Path | str) -> Sweep:
+    """Read and check a sweep file.
+
+    Raises:
+        UsageError: a missing or malformed file, an unknown key, a wrong type, an empty list,
+            zip lists of unequal length, a duplicated value, or a value the command line
+            would refuse; the message names the file and the key.
+    """
+    path = Path(path)
+    doc = _read_toml(path)
+    name = str(path)
+
+    def fail(message: str):
+        raise UsageError(f"{name}: {message}")
+
+    unknown = [k for k in doc if k not in TOP_LEVEL_KEYS]
+    if unknown:
+        fail(f"unknown key '{unknown[0]}'; valid: {', '.join(TOP_LEVEL_KEYS)}")
+    experiment = doc.get("experiment")
+    if experiment is None:
+        fail(f"'experiment' is missing; one of {', '.join(EXPERIMENTS)}")
+    if experiment not in EXPERIMENTS:
+        fail(f"experiment: {_show(experiment)} is not one of {', '.join(EXPERIMENTS)}")
+    kinds = PARAMETERS[experiment]
+    params = doc.get("params", {})
+    grid = doc.get("grid", {})
+    zips = doc.get("zip", [])
+    if not isinstance(params, dict):
+        fail("params: expected a table [params]")
+    if not isinstance(grid, dict):
+        fail("grid: expected a table [grid]")
+    if not isinstance(zips, list) or not all(isinstance(g, dict) for g in zips):
+        fail("zip: expected [[zip]] tables")
+
+    where: dict[str, str] = {}
+
+    def claim(key: str, label: str) -> None:
+        if key not in kinds:
+            fail(f"unknown key '{label}' for experiment '{experiment}'; valid: {', '.join(kinds)}")
+        if key in where:
+            fail(f"'{key}' is set twice ({where[key]} and {label})")
+        where[key] = label
+
+    fixed: dict[str, str] = {}
+    for key, value in params.items():
+        claim(key, f"params.{key}")
+        fixed[key] = _cli_text(name, f"params.{key}", kinds[key], value)
+
+    axes: list[_Axis] = []
+    for key, values in grid.items():
+        label = f"grid.{key}"
+        claim(key, label)
+        texts = [_cli_text(name, label, kinds[key], v) for v in _values(name, label, values)]
+        axes.append(_Axis((key,), tuple((t,) for t in texts), label))
+
+    zipped: list[_Axis] = []
+    for number, group in enumerate(zips, start=1):
+        label = f"zip#{number}"
+        if not group:
+            fail(f"{label}: the group is empty")
+        columns = []
+        for key, values in group.items():
+            claim(key, f"{label}.{key}")
+            columns.append(
+                [
+                    _cli_text(name, f"{label}.{key}", kinds[key], v)
+                    for v in _values(name, f"{label}.{key}", values)
+                ]
+            )
+        lengths = {len(c) for c in columns}
+        if len(lengths) > 1:
+            sizes = ", ".join(f"{k}: {len(c)}" for k, c in zip(group, columns, strict=True))
+            fail(f"{label}: the lists have unequal lengths ({sizes})")
+        rows = tuple(zip(*columns, strict=True))
+        zipped.append(_Axis(tuple(group), rows, label))
+
+    defaults = {o.key: o.default for o in EXPERIMENT_OPTIONS[experiment][0]}
+    for key in CONDITION_PARAMETERS[experiment]:
+        if key not in where:
+            texts = [t.strip() for t in str(defaults[key]).split(",")]
+            where[key] = f"{key} (the command line's default)"
+            if len(texts) == 1:
+                fixed[key] = texts[0]
+            else:
+                axes.append(_Axis((key,), tuple((t,) for t in texts), where[key]))
+    axes += zipped  # zip groups come after the [grid] keys and the defaults
+
+    points = _points(name, experiment, fixed, axes, where)
+    resolved = _resolve(experiment, points, axes, name)
+    return Sweep(
+        path=path,
+        experiment=experiment,
+        resolved=resolved,
+        axes=tuple(a.keys for a in axes if len(a.rows) > 1),
+        points=tuple(points),
+    )
+
+
+def _read_toml(path: Path) -> dict:
+    if not path.exists():
+        raise UsageError(f"sweep file '{path}' does not exist")
+    if not path.is_file():
+        raise UsageError(f"sweep file '{path}' is not a file")
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{path}: malformed TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"{path}: malformed TOML: the file is not UTF-8 text") from None
+    except OSError as exc:
+        raise UsageError(f"sweep file '{path}': cannot read it ({exc.strerror})") from None
+
+
+def _show(value) -> str:
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, bool | int | float):
+        return json.dumps(value) if not isinstance(value, float) else repr(value)
+    return f"a {type(value).__name__}"
+
+
+def _values(name: str, label: str, values) -> list:
+    if not isinstance(values, list):
+        raise UsageError(f"{name}: {label}: expected a list of values, got {_show(values)}")
+    if not values:
+        raise UsageError(f"{name}: {label}: the list is empty")
+    return values
+
+
+def _cli_text(name: str, label: str, kind: str, value) -> str:
+    """Check a TOML value's type and spell it as the command line would read it."""
+
+    def wrong(expected: str):
+        hint = " (values that vary go in [grid])" if isinstance(value, list) else ""
+        raise UsageError(f"{name}: {label}: expected {expected}, got {_show(value)}{hint}")
+
+    if kind == NUMBER:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            wrong("a number")
+        return repr(value) if isinstance(value, float) else str(value)
+    if kind == INTEGER:
+        if isinstance(value, bool) or not isinstance(value, int):
+            wrong("an integer")
+        return str(value)
+    if kind == NAME:
+        if not isinstance(value, str):
+            wrong("a string")
+        if "," in value:
+            raise UsageError(
+                f"{name}: {label}: '{value}' names more than one value (list them in [grid])"
+            )
+        return value
+    # LEVELS: a list of levels, one level, or the command line's comma-separated spelling
+    if isinstance(value, str):
+        return value
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        value = [value]
+    ok = isinstance(value, list) and all(
+        isinstance(v, str) or (isinstance(v, int | float) and not isinstance(v, bool))
+        for v in value
+    )
+    if not ok:
+        raise UsageError(
+            f"{name}: {label}: expected a list of levels such as [0.5, 0.95], got {_show(value)}"
+        )
+    return ",".join(repr(v) if isinstance(v, float) else str(v) for v in value)
+
+
+_OPTION = re.compile(r"^--([a-z0-9-]+): (.*)$", re.DOTALL)
+
+
+def _configure(name: str, experiment: str, texts: dict[str, str], where: dict[str, str]):
+    """Build the experiment's config with its own option parsing and checks."""
+    table, build = EXPERIMENT_OPTIONS[experiment]
+    try:
+        return build(read_all(table, texts))
+    except UsageError as exc:
+        match = _OPTION.match(str(exc))
+        if match is None:
+            raise UsageError(f"{name}: {exc}") from None
+        key = match.group(1).replace("-", "_")
+        raise UsageError(f"{name}: {where.get(key, key)}: {match.group(2)}") from None
+
+
+def _points(name, experiment, fixed, axes, where) -> list[GridPoint]:
+    points = []
+    for combo in itertools.product(*(range(len(a.rows)) for a in axes)):
+        texts = dict(fixed)
+        for axis, i in zip(axes, combo, strict=True):
+            texts.update(zip(axis.keys, axis.rows[i], strict=True))
+        config = _configure(name, experiment, texts, where)
+        points.append(GridPoint(len(points), _parameters(experiment, config), config))
+    return points
+
+
+def _parameters(experiment: str, c) -> dict:
+    """Every parameter of a single-condition config, resolved, in column order."""
+    values = {}
+    for o in parameters(experiment):
+        value = operator.attrgetter(o.attribute)(c)
+        if o.condition:
+            (value,) = value  # one value per grid point (checked by _cli_text for names)
+        values[o.key] = list(value) if o.levels else value
+    return values
+
+
+def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: str) -> dict:
+    """The canonical resolved sweep; refuses an axis that lists a value twice."""
+    axis_keys = {k for a in axes if len(a.rows) > 1 for k in a.keys}
+    first = points[0].params
+    params = {k: v for k, v in first.items() if k not in axis_keys}
+    # resolved values of each axis row, read off the points (row-major product)
+    stride = 1
+    strides = []
+    for axis in reversed(axes):
+        strides.append(stride)
+        stride *= len(axis.rows)
+    strides.reverse()
+    grid: dict[str, list] = {}
+    zips: list[dict[str, list]] = []
+    for axis, s in zip(axes, strides, strict=True):
+        if len(axis.rows) == 1:
+            params.update({k: first[k] for k in axis.keys})
+            continue
+        rows = [tuple(points[i * s].params[k] for k in axis.keys) for i in range(len(axis.rows))]
+        seen: dict[str, int] = {}
+        for i, row in enumerate(rows):
+            token = json.dumps(row)
+            if token in seen:
+                shown = ", ".join(_show(v) for v in row)
+                raise UsageError(f"{name}: {axis.label}: {shown} is listed more than once")
+            seen[token] = i
+        columns = {k: [r[j] for r in rows] for j, k in enumerate(axis.keys)}
+        if axis.label.startswith("zip#"):
+            zips.append(columns)
+        else:
+            grid.update(columns)
+    params = {k: params[k] for k in PARAMETERS[experiment] if k in params}
+    return {"experiment": experiment, "params": params, "grid": grid, "zip": zips}
