@@ -167,7 +167,7 @@ def ece_noise_bound(n: int, bins: int) -> float:
     """Mean + 4 sd of the ECE of a calibrated risk: 0.5 sqrt(B / n) + 4 / (2 sqrt n).
 
     Per bin, E|rate - mean q| <= 1 / (2 sqrt(n_b)); Cauchy-Schwarz over bins gives the mean,
-    bin independence the sd (see tests/test_metrics.py).
+    bin independence the sd (see tests/sim/stats/test_metrics.py).
     """
     return 0.5 * np.sqrt(bins / n) + N_SE * 0.5 / np.sqrt(n)
 

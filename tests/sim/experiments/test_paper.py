@@ -31,7 +31,7 @@ from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
 from sim.stats import metrics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 TABLES = (
     "table1.md",
     "table1.csv",

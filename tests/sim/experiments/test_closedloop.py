@@ -87,7 +87,7 @@ def test_pymunk_world_agrees_with_batch_engine_on_every_trial():
             pymunk_run = TrialOutcomes.concatenate([results[seed, 0][i], results[seed, half][i]])
             assert_same(reference[i], pymunk_run, f"seed {seed}, {condition}")
     # The comparison covers collided trials, not just clean runs (swept-only collisions:
-    # tests/test_trial.py::test_replay_equals_batch_on_swept_only_collisions).
+    # tests/sim/experiments/test_trial.py::test_replay_equals_batch_on_swept_only_collisions).
     assert sum(int(o.collided.sum()) for o in batch(WORLD_CASES[20260719], WORLD_TRIALS)) > 0
 
 
