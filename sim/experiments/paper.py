@@ -152,8 +152,12 @@ class PaperConfig:
     def calibration(self) -> CalibrationStudyConfig:
         return replace(CalibrationStudyConfig(), reps=self.calibration_reps, seed=self.seed)
 
-    def beyond(self) -> ExtensionsConfig:
-        """The extension studies (beyond the paper), reduced like the rest when quick."""
+    def extension_studies(self) -> ExtensionsConfig:
+        """The extension studies (beyond the paper), reduced like the rest when quick.
+
+        (Not `extensions`, the interfaces composim adds to the paper's tables; the resolved
+        config keeps the key "beyond" for these studies, as every results.json has it.)
+        """
         full = ExtensionsConfig(seed=self.seed, n_cal=self.n_cal)
         return full.quick() if self.quick else full
 
@@ -169,7 +173,7 @@ class PaperConfig:
             "closedloop": closed,
             "sensitivity": sensitivity,
             "calibration": asdict(self.calibration()),
-            "beyond": asdict(self.beyond()),
+            "beyond": asdict(self.extension_studies()),
             "scenario": scenario,
         }
 
@@ -334,7 +338,7 @@ def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) 
     log.start("closedloop")
     main_future = executor.submit(timed, run_closedloop, config.closedloop())
     sens_future = executor.submit(timed, run_closedloop, config.sensitivity())
-    beyond_future = executor.submit(timed, run_extensions, config.beyond())
+    beyond_future = executor.submit(timed, run_extensions, config.extension_studies())
     openloop = _stage(log, timings, "openloop", lambda o: f"{len(o['rows'])} rows")(
         openloop_stage, config.openloop(), config.check_rho, config.table_rho,
         config.response_ratios,

@@ -122,10 +122,7 @@ def open_run(
     Returns:
         (run directory, chunk_trials in force, whether per-trial parts are written).
     """
-    from sim import __version__
-
     out = Path(out)
-    digest = sweep.config_hash()
     if resume and force:
         raise UsageError("--resume and --force exclude each other")
     if out.exists() and not force:
@@ -134,41 +131,7 @@ def open_run(
                 f"run directory '{out}' already exists "
                 "(use --resume to continue it or --force to replace it)"
             )
-        try:
-            run = _ResumedDirectory(out)
-            manifest = run.manifest
-            command = manifest["command"]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise UsageError(
-                f"--resume: '{out}' is not a sweep's run directory (no readable manifest)"
-            ) from None
-        if command != "sweep" or not isinstance(manifest.get("sweep"), dict):
-            raise UsageError(f"--resume: '{out}' holds a '{command}' run, not a sweep")
-        stored_hash = manifest["sweep"].get("config_hash", "")
-        if manifest.get("version") != __version__:
-            raise UsageError(
-                f"--resume: '{out}' was written by composim {manifest.get('version')}, "
-                f"this is {__version__} (use --force to start over)"
-            )
-        if stored_hash != digest:
-            raise UsageError(
-                f"--resume: '{out}' was made from a different sweep (config hash "
-                f"{stored_hash[:12]}, {sweep.path} has {digest[:12]}; use --force to start over)"
-            )
-        stored_chunk = manifest["sweep"]["chunk_trials"]
-        if chunk_trials is not None and chunk_trials != stored_chunk:
-            raise UsageError(
-                f"--chunk-trials: {chunk_trials} differs from the run's {stored_chunk} "
-                "(its tasks would not match; omit --chunk-trials to resume)"
-            )
-        parts = manifest["sweep"].get("trial_parts", True)
-        if no_trials and parts:
-            raise UsageError("--no-trials: the run being resumed writes per-trial parts")
-        manifest["status"] = "incomplete"
-        manifest["end_time"] = None
-        manifest.setdefault("resumed", []).append({"argv": sys.argv[1:], "time": _now()})
-        run._write_manifest()
-        return run, stored_chunk, parts
+        return _reopen(sweep, out, chunk_trials, no_trials)
     chunk = DEFAULT_CHUNK_TRIALS if chunk_trials is None else chunk_trials
     head = {k: sweep.resolved[k] for k in ("experiment", "params", "grid")}
     run = RunDirectory(out, command="sweep", config=head, force=force)
@@ -176,7 +139,7 @@ def open_run(
     run.manifest["seed"] = sweep.resolved["params"].get("seed", sweep.resolved["grid"].get("seed"))
     run.manifest["sweep"] = {
         "file": str(sweep.path),
-        "config_hash": digest,
+        "config_hash": sweep.config_hash(),
         "experiment": sweep.experiment,
         "points": len(sweep.points),
         "chunk_trials": chunk,
@@ -184,6 +147,49 @@ def open_run(
     }
     run._write_manifest()
     return run, chunk, not no_trials
+
+
+def _reopen(
+    sweep: Sweep, out: Path, chunk_trials: int | None, no_trials: bool
+) -> tuple[RunDirectory, int, bool]:
+    """The run directory of an earlier run of the same sweep and version, for --resume."""
+    from sim import __version__
+
+    try:
+        run = _ResumedDirectory(out)
+        manifest = run.manifest
+        command = manifest["command"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise UsageError(
+            f"--resume: '{out}' is not a sweep's run directory (no readable manifest)"
+        ) from None
+    if command != "sweep" or not isinstance(manifest.get("sweep"), dict):
+        raise UsageError(f"--resume: '{out}' holds a '{command}' run, not a sweep")
+    stored_hash, digest = manifest["sweep"].get("config_hash", ""), sweep.config_hash()
+    if manifest.get("version") != __version__:
+        raise UsageError(
+            f"--resume: '{out}' was written by composim {manifest.get('version')}, "
+            f"this is {__version__} (use --force to start over)"
+        )
+    if stored_hash != digest:
+        raise UsageError(
+            f"--resume: '{out}' was made from a different sweep (config hash "
+            f"{stored_hash[:12]}, {sweep.path} has {digest[:12]}; use --force to start over)"
+        )
+    stored_chunk = manifest["sweep"]["chunk_trials"]
+    if chunk_trials is not None and chunk_trials != stored_chunk:
+        raise UsageError(
+            f"--chunk-trials: {chunk_trials} differs from the run's {stored_chunk} "
+            "(its tasks would not match; omit --chunk-trials to resume)"
+        )
+    parts = manifest["sweep"].get("trial_parts", True)
+    if no_trials and parts:
+        raise UsageError("--no-trials: the run being resumed writes per-trial parts")
+    manifest["status"] = "incomplete"
+    manifest["end_time"] = None
+    manifest.setdefault("resumed", []).append({"argv": sys.argv[1:], "time": _now()})
+    run._write_manifest()
+    return run, stored_chunk, parts
 
 
 def _now() -> str:
@@ -233,9 +239,6 @@ def run_sweep(
             resume the run's own).
         no_trials: Write no per-trial parts; tasks then send back only their totals.
     """
-    from sim import __version__
-    from sim.io.formats import flatten, to_csv
-
     t0 = time.perf_counter()
     run, chunk, parts = open_run(
         sweep, out, resume=resume, force=force, chunk_trials=chunk_trials, no_trials=no_trials
@@ -247,15 +250,6 @@ def run_sweep(
         if task.task_id in done:
             records[task.point].append(done[task.task_id])
     todo = [t for t in tasks if t.task_id not in done]
-    closed = sweep.experiment == "closedloop"
-    work = (lambda t: t.trials) if closed else (lambda t: 1)
-    progress = Progress(
-        len(tasks),
-        sum(work(t) for t in tasks),
-        len(done),
-        sum(work(t) for t in tasks if t.task_id in done),
-        "trials" if closed else "tasks",
-    )
     log(
         f"sweep: {len(sweep.points)} grid points, {len(tasks)} tasks"
         + (f" ({len(done)} already done)" if resume else "")
@@ -263,24 +257,7 @@ def run_sweep(
     )
     run.manifest["sweep"]["executor"] = executor.describe()
     run._write_manifest()
-
-    def on_done(task: Task, result: TaskResult) -> None:
-        if result.version != __version__:
-            raise RuntimeError(
-                f"a worker runs composim {result.version}, this driver {__version__}: "
-                "results would not be comparable"
-            )
-        if result.outcomes is not None:
-            table = trial_part(sweep, task, result.outcomes)
-            atomic_write_bytes(
-                run.path / "trials" / f"part-{task.task_id}.parquet", parquet_bytes(table)
-            )
-        text = json.dumps(result.record)
-        atomic_write_text(run.path / "tasks" / f"{task.task_id}.json", text)
-        # keep what was written, so a fresh and a resumed run aggregate the same values
-        records[task.point].append(json.loads(text))
-        progress.update(work(task))
-
+    on_done = _TaskWriter(sweep, run, records, _progress(sweep, tasks, done))
     try:
         if todo:
             run_tasks(todo, executor, on_done, log)
@@ -289,18 +266,62 @@ def run_sweep(
     except BaseException:  # a failure or an interrupt: what is finished stays finished
         log(f"sweep: stopped; {run.path} keeps the finished tasks (rerun with --resume)")
         raise
-
     rows = [result_row(sweep, p, records[p.index]) for p in sweep.points]
+    _write_results(run, rows, tasks, time.perf_counter() - t0)
+    return SweepOutcome(rows, len(tasks), len(done), time.perf_counter() - t0, run.path)
+
+
+def _work(sweep: Sweep):
+    """The work of a task, for progress: its trials (closed loop) or 1."""
+    return (lambda t: t.trials) if sweep.experiment == "closedloop" else (lambda t: 1)
+
+
+def _progress(sweep: Sweep, tasks: list[Task], done: dict) -> Progress:
+    work = _work(sweep)
+    unit = "trials" if sweep.experiment == "closedloop" else "tasks"
+    finished = sum(work(t) for t in tasks if t.task_id in done)
+    return Progress(len(tasks), sum(work(t) for t in tasks), len(done), finished, unit)
+
+
+class _TaskWriter:
+    """Persists each finished task (its part, then its record) as the executor reports it."""
+
+    def __init__(self, sweep: Sweep, run: RunDirectory, records: dict, progress: Progress):
+        self.sweep, self.run, self.records, self.progress = sweep, run, records, progress
+        self.work = _work(sweep)
+
+    def __call__(self, task: Task, result: TaskResult) -> None:
+        from sim import __version__
+
+        if result.version != __version__:
+            raise RuntimeError(
+                f"a worker runs composim {result.version}, this driver {__version__}: "
+                "results would not be comparable"
+            )
+        if result.outcomes is not None:
+            table = trial_part(self.sweep, task, result.outcomes)
+            atomic_write_bytes(
+                self.run.path / "trials" / f"part-{task.task_id}.parquet", parquet_bytes(table)
+            )
+        text = json.dumps(result.record)
+        atomic_write_text(self.run.path / "tasks" / f"{task.task_id}.json", text)
+        # keep what was written, so a fresh and a resumed run aggregate the same values
+        self.records[task.point].append(json.loads(text))
+        self.progress.update(self.work(task))
+
+
+def _write_results(run: RunDirectory, rows: list[dict], tasks: list[Task], elapsed: float):
+    """results.csv and results.parquet; the manifest lists them with every part."""
+    from sim.io.formats import flatten, to_csv
+
     run.write_text("results.csv", to_csv(rows))
     run.write_bytes("results.parquet", parquet_bytes(results_table([flatten(r) for r in rows])))
     run.files = ["config.toml", "results.csv", "results.parquet"]
     if any(t.with_trials for t in tasks):
         run.files += [f"trials/part-{t.task_id}.parquet" for t in tasks]
-    elapsed = time.perf_counter() - t0
     resumed = len(run.manifest.get("resumed", []))
     run.timing(f"sweep_resumed_{resumed}" if resumed else "sweep", elapsed)
     run.finish()
-    return SweepOutcome(rows, len(tasks), len(done), elapsed, run.path)
 
 
 def default_out(sweep_file: Path) -> Path:

@@ -123,93 +123,112 @@ def load_sweep(path: Path | str) -> Sweep:
             would refuse; the message names the file and the key.
     """
     path = Path(path)
-    doc = _read_toml(path)
-    name = str(path)
-
-    def fail(message: str):
-        raise UsageError(f"{name}: {message}")
-
-    unknown = [k for k in doc if k not in TOP_LEVEL_KEYS]
-    if unknown:
-        fail(f"unknown key '{unknown[0]}'; valid: {', '.join(TOP_LEVEL_KEYS)}")
-    experiment = doc.get("experiment")
-    if experiment is None:
-        fail(f"'experiment' is missing; one of {', '.join(EXPERIMENTS)}")
-    if experiment not in EXPERIMENTS:
-        fail(f"experiment: {_show(experiment)} is not one of {', '.join(EXPERIMENTS)}")
-    kinds = PARAMETERS[experiment]
-    params = doc.get("params", {})
-    grid = doc.get("grid", {})
-    zips = doc.get("zip", [])
-    if not isinstance(params, dict):
-        fail("params: expected a table [params]")
-    if not isinstance(grid, dict):
-        fail("grid: expected a table [grid]")
-    if not isinstance(zips, list) or not all(isinstance(g, dict) for g in zips):
-        fail("zip: expected [[zip]] tables")
-
-    where: dict[str, str] = {}
-
-    def claim(key: str, label: str) -> None:
-        if key not in kinds:
-            fail(f"unknown key '{label}' for experiment '{experiment}'; valid: {', '.join(kinds)}")
-        if key in where:
-            fail(f"'{key}' is set twice ({where[key]} and {label})")
-        where[key] = label
-
-    fixed: dict[str, str] = {}
-    for key, value in params.items():
-        claim(key, f"params.{key}")
-        fixed[key] = _cli_text(name, f"params.{key}", kinds[key], value)
-
-    axes: list[_Axis] = []
-    for key, values in grid.items():
-        label = f"grid.{key}"
-        claim(key, label)
-        texts = [_cli_text(name, label, kinds[key], v) for v in _values(name, label, values)]
-        axes.append(_Axis((key,), tuple((t,) for t in texts), label))
-
-    zipped: list[_Axis] = []
-    for number, group in enumerate(zips, start=1):
-        label = f"zip#{number}"
-        if not group:
-            fail(f"{label}: the group is empty")
-        columns = []
-        for key, values in group.items():
-            claim(key, f"{label}.{key}")
-            columns.append(
-                [
-                    _cli_text(name, f"{label}.{key}", kinds[key], v)
-                    for v in _values(name, f"{label}.{key}", values)
-                ]
-            )
-        lengths = {len(c) for c in columns}
-        if len(lengths) > 1:
-            sizes = ", ".join(f"{k}: {len(c)}" for k, c in zip(group, columns, strict=True))
-            fail(f"{label}: the lists have unequal lengths ({sizes})")
-        rows = tuple(zip(*columns, strict=True))
-        zipped.append(_Axis(tuple(group), rows, label))
-
-    defaults = {o.key: o.default for o in EXPERIMENT_OPTIONS[experiment][0]}
-    for key in CONDITION_PARAMETERS[experiment]:
-        if key not in where:
-            texts = [t.strip() for t in str(defaults[key]).split(",")]
-            where[key] = f"{key} (the command line's default)"
-            if len(texts) == 1:
-                fixed[key] = texts[0]
-            else:
-                axes.append(_Axis((key,), tuple((t,) for t in texts), where[key]))
-    axes += zipped  # zip groups come after the [grid] keys and the defaults
-
-    points = _points(name, experiment, fixed, axes, where)
-    resolved = _resolve(experiment, points, axes, name)
+    reader = _SweepReader(str(path), _read_toml(path))
+    grid, zipped = reader.grid_axes(), reader.zip_axes()
+    # axes in order: the [grid] keys, then the list-valued defaults left unset, then the zips
+    axes = grid + reader.default_axes() + zipped
+    points = _points(reader.name, reader.experiment, reader.fixed, axes, reader.where)
+    resolved = _resolve(reader.experiment, points, axes, reader.name)
     return Sweep(
         path=path,
-        experiment=experiment,
+        experiment=reader.experiment,
         resolved=resolved,
         axes=tuple(a.keys for a in axes if len(a.rows) > 1),
         points=tuple(points),
     )
+
+
+class _SweepReader:
+    """The checks of one sweep file, each naming the file and the key it refuses.
+
+    Attributes:
+        fixed: key -> command-line spelling of every single-valued parameter.
+        where: key -> where the file sets it (for messages).
+    """
+
+    def __init__(self, name: str, doc: dict) -> None:
+        self.name, self.doc = name, doc
+        unknown = [k for k in doc if k not in TOP_LEVEL_KEYS]
+        if unknown:
+            self.fail(f"unknown key '{unknown[0]}'; valid: {', '.join(TOP_LEVEL_KEYS)}")
+        experiment = doc.get("experiment")
+        if experiment is None:
+            self.fail(f"'experiment' is missing; one of {', '.join(EXPERIMENTS)}")
+        if experiment not in EXPERIMENTS:
+            self.fail(f"experiment: {_show(experiment)} is not one of {', '.join(EXPERIMENTS)}")
+        self.experiment = experiment
+        self.kinds = PARAMETERS[experiment]
+        self.params = doc.get("params", {})
+        self.grid = doc.get("grid", {})
+        self.zips = doc.get("zip", [])
+        if not isinstance(self.params, dict):
+            self.fail("params: expected a table [params]")
+        if not isinstance(self.grid, dict):
+            self.fail("grid: expected a table [grid]")
+        if not isinstance(self.zips, list) or not all(isinstance(g, dict) for g in self.zips):
+            self.fail("zip: expected [[zip]] tables")
+        self.where: dict[str, str] = {}
+        self.fixed: dict[str, str] = {}
+        for key, value in self.params.items():
+            self.claim(key, f"params.{key}")
+            self.fixed[key] = self.text(key, f"params.{key}", value)
+
+    def fail(self, message: str):
+        raise UsageError(f"{self.name}: {message}")
+
+    def claim(self, key: str, label: str) -> None:
+        """Record where `key` is set; refuse an unknown key or a key set twice."""
+        if key not in self.kinds:
+            valid = ", ".join(self.kinds)
+            self.fail(f"unknown key '{label}' for experiment '{self.experiment}'; valid: {valid}")
+        if key in self.where:
+            self.fail(f"'{key}' is set twice ({self.where[key]} and {label})")
+        self.where[key] = label
+
+    def text(self, key: str, label: str, value) -> str:
+        return _cli_text(self.name, label, self.kinds[key], value)
+
+    def texts(self, key: str, label: str, values) -> list[str]:
+        return [self.text(key, label, v) for v in _values(self.name, label, values)]
+
+    def grid_axes(self) -> list[_Axis]:
+        axes = []
+        for key, values in self.grid.items():
+            label = f"grid.{key}"
+            self.claim(key, label)
+            axes.append(_Axis((key,), tuple((t,) for t in self.texts(key, label, values)), label))
+        return axes
+
+    def zip_axes(self) -> list[_Axis]:
+        axes = []
+        for number, group in enumerate(self.zips, start=1):
+            label = f"zip#{number}"
+            if not group:
+                self.fail(f"{label}: the group is empty")
+            columns = []
+            for key, values in group.items():
+                self.claim(key, f"{label}.{key}")
+                columns.append(self.texts(key, f"{label}.{key}", values))
+            if len({len(c) for c in columns}) > 1:
+                sizes = ", ".join(f"{k}: {len(c)}" for k, c in zip(group, columns, strict=True))
+                self.fail(f"{label}: the lists have unequal lengths ({sizes})")
+            axes.append(_Axis(tuple(group), tuple(zip(*columns, strict=True)), label))
+        return axes
+
+    def default_axes(self) -> list[_Axis]:
+        """An axis for each list-valued default the file leaves unset (e.g. closed-loop rho)."""
+        axes = []
+        defaults = {o.key: o.default for o in EXPERIMENT_OPTIONS[self.experiment][0]}
+        for key in CONDITION_PARAMETERS[self.experiment]:
+            if key in self.where:
+                continue
+            texts = [t.strip() for t in str(defaults[key]).split(",")]
+            self.where[key] = f"{key} (the command line's default)"
+            if len(texts) == 1:
+                self.fixed[key] = texts[0]
+            else:
+                axes.append(_Axis((key,), tuple((t,) for t in texts), self.where[key]))
+        return axes
 
 
 def _read_toml(path: Path) -> dict:
