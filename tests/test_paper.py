@@ -91,12 +91,12 @@ def inline_run(tmp_path_factory, perturbed_numbers):
     out = tmp_path_factory.mktemp("paper") / "inline"
     config = PaperConfig.protocol(quick=True)
     run = RunDirectory(out, command="paper", config=config.as_dict())
-    original = report.load_paper_numbers
-    report.load_paper_numbers = lambda: perturbed_numbers
+    original = report.render.load_paper_numbers
+    report.render.load_paper_numbers = lambda: perturbed_numbers
     try:
         run_paper(config, run, workers=1, drawing=Drawing(render_figures=render_figures))
     finally:
-        report.load_paper_numbers = original
+        report.render.load_paper_numbers = original
     run.finish()
     return out
 
@@ -235,10 +235,10 @@ def test_table1_columns(quick_run):
 def test_only_report_opens_the_paper_numbers():
     mentions = []
     for package in ("sim", "estimators", "planners", "viz"):
-        for path in (ROOT / package).rglob("*.py"):
+        for path in sorted((ROOT / package).rglob("*.py")):
             if "paper_numbers" in path.read_text(encoding="utf-8"):
                 mentions.append(path.relative_to(ROOT).as_posix())
-    assert mentions == ["sim/report/__init__.py"]
+    assert mentions == ["sim/report/__init__.py", "sim/report/numbers.py", "sim/report/render.py"]
 
 
 def test_verdict_agrees_inside_and_differs_outside():

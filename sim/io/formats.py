@@ -90,3 +90,25 @@ def _numeric(text: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+MARKDOWN_ALIGN = {"l": ":---", "r": "---:", "c": ":---:"}  # column alignment -> rule cell
+
+
+def markdown_table(header: Sequence[str], align: str, rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub-flavoured Markdown table, one line per row, ending in a newline.
+
+    Args:
+        header: The column titles, written as given.
+        align: One letter per column: "l" left, "r" right, "c" centred.
+        rows: The body cells, already formatted; a "|" inside a cell is escaped.
+
+    Returns:
+        The table's text.
+    """
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(MARKDOWN_ALIGN[a] for a in align) + "|",
+    ]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
