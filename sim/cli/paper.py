@@ -13,7 +13,7 @@ from pathlib import Path
 
 from sim import options as opt
 from sim.experiments import parameters
-from sim.experiments.extensions import EXTENSIONS_DIR, render_extension_tables
+from sim.experiments.extensions import EXTENSIONS_DIR
 from sim.experiments.paper import PaperConfig, PaperRun, compute, timed
 from sim.io.formats import to_csv, to_json
 from sim.io.results import RESULTS
@@ -87,7 +87,7 @@ def write_results(paper: PaperRun, run: RunDirectory, log: StageLog) -> None:
     for name, text in report.render_comparison(results).items():
         run.write_text(name, text)
     run.write_text("summary.csv", to_csv(summary_rows(results)))
-    for name, text in render_extension_tables(results["extensions"], results).items():
+    for name, text in report.render_extension_tables(results["extensions"], results).items():
         run.write_text(f"{EXTENSIONS_DIR}/{name}", text)
     timings["report"] = time.perf_counter() - t0
     log.done("report", timings["report"], "report.md, summary.md, summary.csv")
