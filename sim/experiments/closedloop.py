@@ -54,7 +54,7 @@ _DEFAULT = {o.key: o.value for o in OPTIONS}
 
 
 @dataclass(frozen=True)
-class ClosedLoopConfig(p.ErrorModel):
+class ClosedLoopConfig(p.ClosedLoopModel):
     """Parameters of a closed-loop batch; conditions are rho x interface x alpha.
 
     Defaults: `OPTIONS`.
@@ -133,18 +133,10 @@ def run_closedloop(
         conditions,
         config.trials if trials is None else trials,
         first_trial=first_trial,
-        seed=config.seed,
-        sigma_p=config.sigma_p,
-        sigma_v=config.sigma_v,
-        radius=config.radius,
-        n_cal=config.n_cal,
-        scenario=config.scenario,
         chunk_trials=chunk,
         on_chunk=progress,
-        marginals=config.marginals,
-        dependence=config.dependence,
-        temporal_phi=config.temporal_phi,
         engine=config.engine,
+        **config.engine_model(),
     )
     return ClosedLoopResult(conditions, outcomes)
 

@@ -122,3 +122,25 @@ class ErrorModel:
     def error_law(self, rho: float):
         """The joint law of the estimators' errors at correlation `rho`."""
         return make_error_law(self.sigma_p, self.sigma_v, rho, self.marginals, self.dependence)
+
+
+class ClosedLoopModel(ErrorModel):
+    """A config of the closed loop: everything the engines need besides conditions and trials.
+
+    For configs with fields seed, sigma_p, sigma_v, radius, n_cal, marginals, dependence,
+    temporal_phi and a `scenario`.
+    """
+
+    def engine_model(self) -> dict:
+        """Keyword arguments of `sim.engines.run_batch` and `sim.engines.step_rule`."""
+        return dict(
+            seed=self.seed,
+            sigma_p=self.sigma_p,
+            sigma_v=self.sigma_v,
+            radius=self.radius,
+            n_cal=self.n_cal,
+            scenario=self.scenario,
+            marginals=self.marginals,
+            dependence=self.dependence,
+            temporal_phi=self.temporal_phi,
+        )

@@ -52,7 +52,7 @@ _DEFAULT = {o.key: o.value for o in OPTIONS}
 
 
 @dataclass(frozen=True)
-class TrialConfig(p.ErrorModel):
+class TrialConfig(p.ClosedLoopModel):
     """Which trial to replay and under what (defaults: `OPTIONS`)."""
 
     rho: float = _DEFAULT["rho"][0]
@@ -77,21 +77,15 @@ class TrialConfig(p.ErrorModel):
     @classmethod
     def of_closedloop(cls, config, *, rho: float, alpha: float, index: int) -> TrialConfig:
         """Trial `index` of a closed-loop batch (a `ClosedLoopConfig`) at (rho, alpha)."""
+        shared = ("trials", "seed", "radius", "sigma_p", "sigma_v", "n_cal")
+        shared += ("marginals", "dependence", "temporal_phi")
         return cls(
             rho=rho,
             interfaces=tuple(config.interfaces),
             alpha=alpha,
             index=index,
-            trials=config.trials,
-            seed=config.seed,
-            radius=config.radius,
-            sigma_p=config.sigma_p,
-            sigma_v=config.sigma_v,
-            n_cal=config.n_cal,
             max_steps=config.scenario.max_steps,
-            marginals=config.marginals,
-            dependence=config.dependence,
-            temporal_phi=config.temporal_phi,
+            **{name: getattr(config, name) for name in shared},
         )
 
 
@@ -228,18 +222,8 @@ def replay_trial(config: TrialConfig, scenario: CrossingScenario | None = None) 
         obstacle_speed=float(draws.obstacle_speed[0]),
     )
     for name in config.interfaces:
-        rule = step_rule(
-            Condition(config.rho, name, config.alpha),
-            seed=config.seed,
-            sigma_p=config.sigma_p,
-            sigma_v=config.sigma_v,
-            radius=config.radius,
-            n_cal=config.n_cal,
-            scenario=scenario,
-            marginals=config.marginals,
-            dependence=config.dependence,
-            temporal_phi=config.temporal_phi,
-        )
+        condition = Condition(config.rho, name, config.alpha)
+        rule = step_rule(condition, **{**config.engine_model(), "scenario": scenario})
         run = TrialRun(interface=rule.interface.name)
 
         def record(step: Step, run=run) -> None:
