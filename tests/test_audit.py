@@ -17,6 +17,7 @@ from scipy import stats
 from estimators.interfaces import Budget, Independence, Oracle, Robust
 from estimators.modules import MarginalReport
 from sim import audit
+from sim.audit import coverage
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.io.formats import to_json
 
@@ -191,7 +192,7 @@ def test_interface_variances_match_the_registry(sp, sv, h, rho, bound):
     assert got["independence"] == pytest.approx(Independence(reports).composed_variance(h))
     assert got["robust"] == pytest.approx(Robust(reports).composed_variance(h))
     assert got["budget"] == pytest.approx(Budget(reports, bound).composed_variance(h))
-    truth = audit._quad(a, np.array([[1.0, rho], [rho, 1.0]]))
+    truth = coverage._quad(a, np.array([[1.0, rho], [rho, 1.0]]))
     assert truth == pytest.approx(Oracle(reports, rho).composed_variance(h))
 
 
