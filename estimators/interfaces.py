@@ -18,11 +18,7 @@ import numpy as np
 
 from estimators.composition import correlated_sum_variance, covariance_sum_variance
 from estimators.modules import MarginalReport
-from estimators.predictions import (  # noqa: F401  (conformal_quantile: TEMP re-export)
-    EmpiricalPrediction,
-    GaussianPrediction,
-    conformal_quantile,
-)
+from estimators.predictions import EmpiricalPrediction, GaussianPrediction
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 # scipy.special, not scipy.stats: the distribution functions without its import time
 from scipy.special import ndtr
 
-from estimators.interfaces import conformal_quantile
+from estimators.predictions import conformal_quantile
 from sim.audit.config import CONFIDENCE, TOLERANCE_PROBABILITY, AuditConfig
 from sim.audit.dependence import Dependence
 from sim.stats import metrics

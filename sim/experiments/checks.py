@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import stats
-from scipy.special import ndtri
 
 from estimators import GaussianErrorLaw, MarginalReport, make_interface
 from estimators.interfaces import Evidence
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.experiments.openloop import OpenLoopConfig
 from sim.stats import metrics
+from sim.stats.calibration import probability_within_tolerance
 
 
 def analytic_coverage_check(ol: OpenLoopConfig, check_rho: tuple[float, ...]) -> list[dict]:
@@ -85,25 +85,13 @@ def empirical_calibration_spread(n_cal: int, level: float) -> dict:
     }
 
 
-def exact_fraction_within(n_cal: int, level: float, tolerance: float) -> float:
-    """P(|analytic coverage - level| <= tolerance) for an n_cal-sample covariance (exact)."""
-    df = n_cal - 1
-    z = metrics.central_quantile(level)
-    lo = max(level - tolerance, 0.0)
-    hi = min(level + tolerance, 1.0)
-    r_lo = float(ndtri(0.5 * (1 + lo))) / z
-    r_hi = float(ndtri(0.5 * (1 + hi))) / z if hi < 1 else np.inf
-    law = stats.chi2(df)
-    return float(law.cdf(r_hi**2 * df) - law.cdf(r_lo**2 * df))
-
-
 def calibration_stage(config: CalibrationStudyConfig) -> list[dict]:
     """The rows of `composim calibration`, plus a binomial SE and the exact fraction."""
     rows = run_calibration_study(config)
     for row in rows:
         p = row["fraction_within_tolerance"]
         row["fraction_within_tolerance_se"] = metrics.binomial_se(p, row["reps"])
-        row["exact_fraction_within_tolerance"] = exact_fraction_within(
+        row["exact_fraction_within_tolerance"] = probability_within_tolerance(
             row["n_cal"], config.level, config.tolerance
         )
     return rows

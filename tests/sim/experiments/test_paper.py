@@ -23,13 +23,14 @@ from scipy.special import ndtr
 
 from sim import report
 from sim.cli.paper import StageLog, run_paper
-from sim.experiments.checks import empirical_calibration_spread, exact_fraction_within
+from sim.experiments.checks import empirical_calibration_spread
 from sim.experiments.openloop import openloop_details
 from sim.experiments.paper import PaperConfig
 from sim.io.results import load_results
 from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
 from sim.stats import metrics
+from sim.stats.calibration import probability_within_tolerance as exact_fraction_within
 
 ROOT = Path(__file__).resolve().parents[3]
 TABLES = (
