@@ -5,22 +5,23 @@ of (seed, trial index, condition), the kinematics are exact, and the run directo
 import dataclasses
 import hashlib
 import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from collections import Counter
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from estimators import GaussianErrorLaw, GaussianPrediction
+from estimators import GaussianErrorLaw, GaussianPrediction, available_interfaces
 from planners import CrossingController, conflict_risk, time_to_crossing
-from sim.engines import run_batch, run_world_batch
+from sim.engines import run_batch, run_world_batch, step_rule
+from sim.engines.world import run_world_trials
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import FIELDS, NO_COLLISION, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, TrialDraws
 from sim.model.scenario import PAPER_SCENARIO
 
 ALL = ("independence", "empirical", "oracle", "robust", "budget:0.5")
+N_SE = 4.0  # statistical checks are 4-standard-error tests
 MODEL = dict(sigma_p=0.30, sigma_v=0.20, radius=0.50, n_cal=1000)
 
 
@@ -48,47 +49,61 @@ def assert_same(a: TrialOutcomes, b: TrialOutcomes, what=""):
 
 # ----------------------------------------------------------------------------- engines agree
 
-# Several (rho, alpha) points, every interface at least once, two seeds.
-WORLD_CASES = {
-    20260719: [Condition(0.9, name, 0.05) for name in ALL],
-    4242: [
-        Condition(-0.6, "independence", 0.01),
-        Condition(0.3, "budget:0.5", 0.10),
-    ],
-}
-WORLD_TRIALS = 2000
+# Every registered interface (a parameterised one with parameter 0.5).
+INTERFACES = tuple(name.replace(":RB", ":0.5") for name in available_interfaces())
+# Obstacles fast enough to jump over the box within a step: swept-only collisions abound.
+FAST = dataclasses.replace(
+    PAPER_SCENARIO,
+    obstacle_speed_min=2.0,
+    obstacle_speed_max=5.0,
+    obstacle_y_min=-16.0,
+    obstacle_y_max=-0.5,
+)
+# (world, seed, alpha, trials of the batch pass): the paper's world, where collisions are
+# common at rho = -0.9, and the fast one, where swept-only collisions are.
+AGREEMENT_CASES = ((PAPER_SCENARIO, 20260719, 0.05, 10_000), (FAST, 4242, 0.2, 3_000))
+AGREEMENT_RHO = (-0.9, -0.3, 0.3, 0.9)
+REPLAYED = {"collided": 12, "swept-only": 12, "ordinary": 4}  # trials per condition, at most
 
 
 def test_pymunk_world_agrees_with_batch_engine_on_every_trial():
-    """The pymunk reference world and the batch engine agree on every outcome of every trial.
+    """The pymunk world and the batch engine agree on every outcome of every replayed trial.
 
-    2000 trials for 7 conditions (about 30 s of world time, split over two processes).
+    A batch pass over every interface at rho = -0.9, -0.3, +0.3, +0.9 in both worlds finds
+    the interesting trials; per condition the world replays up to 12 that collided, up to 12
+    with a swept-only collision and 4 ordinary ones drawn at random. Coverage: hundreds of
+    collided and of swept-only trial-conditions, at negative and at positive rho, for every
+    interface (about 900 world trials, a few seconds).
     """
-    half = WORLD_TRIALS // 2
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
-        futures = {
-            (seed, first): pool.submit(
-                run_world_batch,
-                conditions,
-                half,
-                seed=seed,
-                scenario=PAPER_SCENARIO,
-                first_trial=first,
-                **MODEL,
-            )
-            for seed, conditions in WORLD_CASES.items()
-            for first in (0, half)
-        }
-        results = {key: f.result() for key, f in futures.items()}
-    for seed, conditions in WORLD_CASES.items():
-        reference = batch(conditions, WORLD_TRIALS, seed=seed)
-        for i, condition in enumerate(conditions):
-            pymunk_run = TrialOutcomes.concatenate([results[seed, 0][i], results[seed, half][i]])
-            assert_same(reference[i], pymunk_run, f"seed {seed}, {condition}")
-    # The comparison covers collided trials, not just clean runs (swept-only collisions:
-    # tests/sim/experiments/test_trial.py::test_replay_equals_batch_on_swept_only_collisions).
-    assert sum(int(o.collided.sum()) for o in batch(WORLD_CASES[20260719], WORLD_TRIALS)) > 0
+    covered: Counter = Counter()
+    for scenario, seed, alpha, trials in AGREEMENT_CASES:
+        conditions = [Condition(rho, name, alpha) for rho in AGREEMENT_RHO for name in INTERFACES]
+        reference = batch(conditions, trials, seed=seed, scenario=scenario)
+        draws = TrialDraws(seed, 0, trials, scenario)
+        rng = np.random.default_rng(seed)
+        for condition, o in zip(conditions, reference, strict=True):
+            picks = {
+                "collided": np.flatnonzero(o.collided)[: REPLAYED["collided"]],
+                "swept-only": np.flatnonzero(o.swept_collided & ~o.collided)[
+                    : REPLAYED["swept-only"]
+                ],
+                "ordinary": rng.choice(
+                    np.flatnonzero(~o.swept_collided), REPLAYED["ordinary"], replace=False
+                ),
+            }
+            picked = np.sort(np.concatenate(list(picks.values())))
+            rule = step_rule(condition, seed=seed, scenario=scenario, **MODEL)
+            replayed = run_world_trials(draws, rule, scenario, picked.tolist())
+            assert_same(o.take(picked), replayed, f"seed {seed}, {condition}, trials {picked}")
+            side = "rho < 0" if condition.rho < 0 else "rho > 0"
+            for kind, k in picks.items():
+                covered[kind] += k.size
+                covered[kind, side, condition.interface] += k.size
+    assert covered["collided"] >= 300 and covered["swept-only"] >= 200, covered
+    for name in INTERFACES:
+        for side in ("rho < 0", "rho > 0"):
+            assert covered["collided", side, name] > 0, (name, side)
+            assert covered["swept-only", side, name] > 0, (name, side)
 
 
 def test_engines_agree_on_timeouts():
@@ -230,12 +245,18 @@ def test_outcomes_are_consistent(paper_batch):
         assert o.swept_collided.sum() >= o.collided.sum()
 
 
-def test_dependence_matters_in_closed_loop(paper_batch):
-    """Sanity of the experiment: at rho = 0.9 independence collides more than robust."""
-    conditions, outcomes = paper_batch
-    by = {(c.rho, c.interface): o for c, o in zip(conditions, outcomes, strict=True)}
-    assert by[0.9, "independence"].collided.sum() > by[0.9, "robust"].collided.sum()
-    assert by[0.9, "robust"].stop_steps.mean() > by[0.9, "independence"].stop_steps.mean()
+def test_dependence_matters_in_closed_loop():
+    """Sanity of the experiment: at rho = 0.9 independence collides more often than robust,
+    and robust stops more, each by more than 4 standard errors of the paired difference on
+    30,000 matched trials (McNemar's sqrt(discordant trials) for the collision counts, the
+    sd of the per-trial differences over sqrt(n) for the stop steps)."""
+    n = 30_000
+    ind, rob = batch([Condition(0.9, "independence", 0.05), Condition(0.9, "robust", 0.05)], n)
+    excess = int(ind.collided.sum()) - int(rob.collided.sum())
+    discordant = int((ind.collided != rob.collided).sum())
+    assert excess > N_SE * np.sqrt(discordant), (excess, discordant)
+    extra = rob.stop_steps.astype(float) - ind.stop_steps
+    assert extra.mean() > N_SE * extra.std(ddof=1) / np.sqrt(n), extra.mean()
 
 
 # ----------------------------------------------------------------------------- planner
