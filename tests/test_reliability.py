@@ -1012,12 +1012,27 @@ def test_alpha_near_one_always_goes():
 
 
 def test_alpha_near_zero_is_finite_and_cautious():
-    """alpha = 1e-9: no NaN; the robot stops at least as much as at alpha = 0.05."""
-    rows = _closedloop(rho=(-1.0, 0.0, 1.0), alpha=(1e-9, 0.05))
-    for (rho, interface, alpha), row in rows.items():
-        if alpha == 1e-9:
-            other = rows[(rho, interface, 0.05)]
-            assert row["mean_stop_steps"] >= other["mean_stop_steps"], (interface, rho)
+    """alpha = 1e-9: no NaN, and on every matched trial the robot stops at least as often as
+    at alpha = 0.05, by more than 4 standard errors on average.
+
+    Per trial this is exact: the risk depends on the robot's position and the step's draws
+    only, so at the same position a stricter threshold goes only where a laxer one does;
+    both robots move on the same grid, so the stricter one is never ahead and never finishes
+    first. The mean excess is tested against the sd of the per-trial excess over sqrt(n).
+    """
+    rows = _closedloop(rho=(-1.0, 0.0, 1.0), alpha=(1e-9, 0.05))  # no NaN in any row
+    config = ClosedLoopConfig(
+        trials=300, interfaces=ALL_INTERFACES, rho=(-1.0, 0.0, 1.0), alpha=(1e-9, 0.05)
+    )
+    result = run_closedloop(config)
+    for rho, interface, alpha in rows:
+        if alpha != 1e-9:
+            continue
+        strict, lax = result.at(rho, interface, 1e-9), result.at(rho, interface, 0.05)
+        excess = strict.stop_steps.astype(float) - lax.stop_steps
+        assert np.all(excess >= 0) and np.all(strict.steps >= lax.steps), (interface, rho)
+        se = excess.std(ddof=1) / math.sqrt(excess.size)
+        assert excess.mean() > 4.0 * se, (interface, rho, excess.mean(), se)
 
 
 def test_radius_larger_than_the_world_times_out():

@@ -7,6 +7,7 @@ that chi-square, which gives the fraction within tolerance and the coverage quan
 closed form.
 """
 
+import itertools
 import json
 
 import numpy as np
@@ -77,12 +78,27 @@ def test_fraction_within_tolerance_matches_chi_square(study):
 
 
 def test_fraction_within_tolerance_grows_with_n_cal(study):
-    """More calibration data, better calibrated: the fraction at 1000 is >= the one at 25."""
-    _, rows = study
-    for rho in (-0.9, 0.9):
+    """More calibration data, better calibrated, by the chi-square law's amount: each step
+    in n_cal moves the fraction by the closed-form difference within 4 SE, and from 25 to
+    1000 it grows by more than 4 SE. SE = sqrt(p1 (1 - p1) / reps + p2 (1 - p2) / reps), the
+    error of two independent fractions: the calibration sets are nested in n_cal, which
+    correlates the fractions positively, so the true SE is smaller and the test conservative.
+    """
+    config, rows = study
+    reps = config.reps
+
+    def se(p1, p2):
+        return np.sqrt(p1 * (1 - p1) / reps + p2 * (1 - p2) / reps)
+
+    for rho in config.rho:
         by_n = {r["n_cal"]: r["fraction_within_tolerance"] for r in rows if r["rho"] == rho}
-        assert by_n[1000] >= by_n[25]
-        assert by_n[1000] > 0.95 > by_n[25]  # closed form: 0.9997 and 0.46
+        p = {n: fraction_within_closed_form(n, config.level, config.tolerance) for n in by_n}
+        ns = sorted(by_n)
+        for a, b in itertools.pairwise(ns):
+            moved, expected = by_n[b] - by_n[a], p[b] - p[a]
+            assert abs(moved - expected) <= N_SE * max(se(p[a], p[b]), 1 / reps), (rho, a, b)
+        first, last = ns[0], ns[-1]
+        assert by_n[last] - by_n[first] > N_SE * se(p[first], p[last]), (rho, by_n)
 
 
 def test_analytic_coverage_quantiles_match_chi_square(study):
@@ -115,18 +131,37 @@ def test_small_calibration_sets_follow_chi_square_closely():
         assert stats.binomtest(k, config.reps, p).pvalue >= P_4SIGMA, (row, p)
 
 
-def test_test_coverage_tracks_analytic_coverage(study):
-    """Test coverage = analytic coverage + binomial noise of sd <= 0.5 / sqrt(test_samples).
+def held_out_coverage_cdf(coverage, n_cal, level, test_samples, points=4000):
+    """P(test coverage <= coverage): the binomial noise of the test set over the chi-square
+    law of the fit.
 
-    A quantile moves by at most the largest per-repetition noise; 5 sd bounds it over
-    400 repetitions (probability of exceeding it about 2e-4).
+    Given its fit, a repetition's test coverage is Binomial(test_samples, A) / test_samples
+    with A its analytic coverage, a monotone map of (n_cal - 1) s_I^2 / s_true^2 ~
+    chi2(n_cal - 1); the mixture is a midpoint rule over that law's quantiles. At an atom
+    k / test_samples the mid-distribution value (half the atom) is returned.
     """
+    u = stats.chi2.ppf((np.arange(points) + 0.5) / points, n_cal - 1)
+    a = 2 * stats.norm.cdf(stats.norm.ppf(0.5 + level / 2) * np.sqrt(u / (n_cal - 1))) - 1
+    k = coverage * test_samples
+    if abs(k - round(k)) < 1e-6:
+        k = round(k)
+        return float(
+            np.mean(stats.binom.cdf(k, test_samples, a) - 0.5 * stats.binom.pmf(k, test_samples, a))
+        )
+    return float(np.mean(stats.binom.cdf(np.floor(k), test_samples, a)))
+
+
+def test_test_coverage_tracks_analytic_coverage(study):
+    """The test coverage quantiles follow the closed-form law of the test coverage (the
+    chi-square law of the fit plus the binomial noise of a 10,000-sample test set, about
+    0.22 pp): F(sample q-quantile) is within 4 SE sqrt(q (1 - q) / reps) of q, F the law's
+    CDF, as for the analytic quantiles."""
     config, rows = study
-    bound = 5 * 0.5 / np.sqrt(config.test_samples)
     for row in rows:
-        for q in ("0.05", "0.5", "0.95"):
-            gap = row["test_coverage_quantiles"][q] - row["analytic_coverage_quantiles"][q]
-            assert abs(gap) <= bound, (row, q)
+        for q_text, value in row["test_coverage_quantiles"].items():
+            q = float(q_text)
+            f = held_out_coverage_cdf(value, row["n_cal"], config.level, config.test_samples)
+            assert abs(f - q) <= N_SE * np.sqrt(q * (1 - q) / config.reps), (row, q_text, f)
 
 
 def test_study_is_deterministic():

@@ -163,27 +163,43 @@ def test_brier_matches_closed_form(point):
         assert abs(row["brier"] - mean) <= N_SE * np.sqrt(var / N), row
 
 
-def ece_noise_bound(n: int, bins: int) -> float:
-    """Mean + 4 sd of the ECE of a calibrated risk: 0.5 sqrt(B / n) + 4 / (2 sqrt n).
+def ece_noise_bound(true_std: float, radius: float, half_range: float, n: int, bins: int):
+    """Mean + 4 sd of the ECE of the true conflict risk, from its closed form.
 
-    Per bin, E|rate - mean q| <= 1 / (2 sqrt(n_b)); Cauchy-Schwarz over bins gives the mean,
-    bin independence the sd (see tests/sim/stats/test_metrics.py).
+    With m ~ U[-R, R], q(m) = P(|m - e_h| <= r) is the true conflict probability, so in bin b
+    D_b = sum (c_i - q_i) has mean 0 and variance V_b = sum q_i (1 - q_i), whose expectation
+    n E[q (1 - q); q in b] is a quadrature over m; ECE = sum_b |D_b| / n. Each |D_b| is a
+    folded normal (central limit), of mean sqrt(2 V_b / pi) and variance (1 - 2 / pi) V_b,
+    and the bins hold disjoint samples, so they add independently.
     """
-    return 0.5 * np.sqrt(bins / n) + N_SE * 0.5 / np.sqrt(n)
+    m = np.linspace(-half_range, half_range, 400_001)
+    q = stats.norm.cdf((radius - m) / true_std) - stats.norm.cdf((-radius - m) / true_std)
+    index = np.minimum((q * bins).astype(int), bins - 1)
+    v = n * np.bincount(index, weights=q * (1 - q), minlength=bins) / m.size
+    mean = np.sum(np.sqrt(2 * v / np.pi)) / n
+    sd = np.sqrt((1 - 2 / np.pi) * v.sum()) / n
+    return mean + N_SE * sd
 
 
 def test_oracle_conflict_risk_is_calibrated(point):
-    """The oracle's risk is the true conflict probability: its ECE is sampling noise only."""
-    config, _, rows = point
+    """The oracle's risk is the true conflict probability: its ECE is sampling noise only
+    (at most the closed-form mean + 4 sd of a calibrated risk's ECE, here about 0.003)."""
+    config, h, rows = point
     for row in (r for r in rows if r["interface"] == "oracle"):
-        assert row["ece"] <= ece_noise_bound(N, config.ece_bins), row
+        law = GaussianErrorLaw(config.sigma_p, config.sigma_v, row["rho"])
+        s_t = float(np.sqrt(law.composed_variance(h)))
+        bound = ece_noise_bound(s_t, config.radius, config.query_half_range, N, config.ece_bins)
+        assert row["ece"] <= bound, (row, bound)
 
 
 def test_independence_risk_is_miscalibrated_at_the_paper_point():
-    """At rho = 0.9 (paper point) the independence risk's ECE is far above the noise bound."""
+    """At rho = 0.9 (paper point) the independence risk's ECE is far above what a calibrated
+    risk's ECE reaches (mean + 4 sd), which bounds the oracle's."""
     config = OpenLoopConfig(rho=(0.9,), interfaces=("independence", "oracle"), samples=N)
     ind, ora = run_openloop(config)
-    assert ind["ece"] > 3 * ece_noise_bound(N, config.ece_bins) > ora["ece"]
+    s_t = float(np.sqrt(GaussianErrorLaw(0.3, 0.2, 0.9).composed_variance(3.0)))
+    bound = ece_noise_bound(s_t, config.radius, config.query_half_range, N, config.ece_bins)
+    assert ind["ece"] > bound >= ora["ece"]
 
 
 def test_run_is_deterministic_and_seeded():
