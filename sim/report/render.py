@@ -13,7 +13,7 @@ from sim.experiments.paper import QUICK_FACTOR
 from sim.experiments.trial import TrialConfig
 from sim.io.formats import markdown_table
 from sim.io.results import load_results
-from sim.report.claims import check_qualitative
+from sim.report.claims import FAILS, HOLDS, WITHIN_MC, check_qualitative
 from sim.report.comparison import compare_all
 from sim.report.display import fmt_rho, pct, plus_minus
 from sim.report.numbers import NUMBERS_FILE, load_paper_numbers
@@ -47,7 +47,12 @@ COMPARISON_HEADER = [
     "Verdict",
     "Reason",
 ]
-HOLDS = {True: "yes", False: "**no**", None: "not checked"}
+VERDICT_CELL = {
+    HOLDS: "yes",
+    WITHIN_MC: "holds within Monte Carlo error, not literally",
+    FAILS: "**no**",
+    None: "not checked",
+}
 
 PROTOCOL_DETAILS = (
     "The closed loop needs choices the paper leaves open; composim takes them from its "
@@ -83,6 +88,20 @@ VERDICT_METHOD = (
     "calibration samples, which no test-sample SE covers), *Monte Carlo* (within 3 SE of "
     "the difference), or *unexplained*.\n"
 )
+QUALITATIVE_METHOD = (
+    "Each claim is judged on its literal words first: the bound, ordering or equality it "
+    "states, with our numbers as the paper would print them (a stated bound to its printed "
+    'digits: 0.037 pp, printed 0.04, is not "within 0.03 percentage points"), and a '
+    'statement about expectations or sampling noise ("identical in expectation", "arise '
+    'only from finite Monte Carlo sampling") by a family-wise 95% test (Bonferroni over '
+    "the comparisons it covers). A claim **holds** when its words are true of our numbers. "
+    "A literal miss **holds within Monte Carlo error, not literally** when a 95% test "
+    "cannot tell our numbers from ones of which the words are true: for a bound on one of "
+    "the paper's numbers, the difference test above; for an ordering of two of ours, "
+    "1.96 standard errors of their difference (paired on matched trials for collisions "
+    "and stop steps against the oracle, unpaired otherwise). Otherwise it does **not** "
+    "hold. The Check column says how each claim's words are read.\n"
+)
 
 
 def render_comparison(results: dict) -> dict[str, str]:
@@ -105,14 +124,13 @@ def render_summary(results: dict, numbers: dict) -> str:
     comparisons = compare_all(results, numbers)
     qualitative = check_qualitative(results, numbers)
     agree, differ = _count(comparisons)
-    holds = sum(1 for q in qualitative if q["holds"])
     title = "# composim paper"
     if results["protocol"] == "quick":
         title += f" — {results['label']}"
     return (
         f"{title}\n\n"
         f"- Paper numbers: {agree} agree, {differ} differ (report.md).\n"
-        f"- Qualitative claims: {holds} of {len(qualitative)} hold (report.md).\n"
+        f"- Qualitative claims: {_claim_counts(qualitative)} (report.md).\n"
         "- Tables: table1.md/.csv, sensitivity.md/.csv, calibration.md/.csv; every number in "
         "results.json; per-trial outcomes in trials.parquet; condition rows in summary.csv.\n"
         "- Figures: figure1.png, figure2.png, reliability.png; recordings under recordings/.\n"
@@ -168,7 +186,7 @@ def _introduction(R: Results) -> list[str]:
 def _summary_section(
     R: Results, comparisons: list[Comparison], qualitative: list[dict]
 ) -> list[str]:
-    """The verdict counts, by reason, and the qualitative claims that hold."""
+    """The verdict counts, by reason, and the qualitative verdicts."""
     agree, differ = _count(comparisons)
     n_table1 = sum(1 for c in comparisons if c.source == "Table I")
     differing = [c for c in comparisons if c.estimates and not c.agrees]
@@ -179,8 +197,6 @@ def _summary_section(
     # the text repeats some of Table I's numbers: count each differing number once
     distinct = {(c.quantity, c.suite, c.where, c.paper) for c in differing}
     mc = [c for c in comparisons if c.estimates and c.estimates[0].kind != "exact"]
-    holds = sum(1 for q in qualitative if q["holds"])
-    checked = sum(1 for q in qualitative if q["holds"] is not None)
     out = ["## Summary\n"]
     out.append(
         f"- {len(comparisons)} paper numbers ({n_table1} in Table I, "
@@ -197,7 +213,14 @@ def _summary_section(
         f"of the {len(mc)} Monte Carlo comparisons (they are not independent: matched trials "
         f"and shared samples move rows together)."
     )
-    out.append(f"- Qualitative claims: **{holds} of {checked} hold** on our results.")
+    within = [f"`{q['id']}`" for q in qualitative if q["verdict"] == WITHIN_MC]
+    failing = [f"`{q['id']}`" for q in qualitative if q["verdict"] == FAILS]
+    out.append(
+        f"- Qualitative claims: **{_claim_counts(qualitative)}** on our results"
+        + (f"; within Monte Carlo error only: {', '.join(within)}" if within else "")
+        + (f"; not holding: {', '.join(failing)}" if failing else "")
+        + "."
+    )
     if R.quick:
         out.append(
             f"- {R.doc['label']}: intervals are about {math.sqrt(QUICK_FACTOR):.1f}× wider "
@@ -243,13 +266,19 @@ def _text_numbers_section(claims: list[Comparison]) -> list[str]:
 
 
 def _qualitative_section(qualitative: list[dict]) -> list[str]:
-    """Each qualitative claim, its check, whether it holds, and our numbers."""
+    """Each qualitative claim, how its words are read, its verdict, and our numbers."""
     rows = [
-        [f"`{q['id']}` ({q['section']}, {q['kind']})", q["check"], HOLDS[q["holds"]], q["ours"]]
+        [
+            f"`{q['id']}` ({q['section']}, {q['kind']})",
+            q["check"],
+            VERDICT_CELL[q["verdict"]],
+            q["ours"],
+        ]
         for q in qualitative
     ]
     return [
         "## Qualitative claims\n",
+        QUALITATIVE_METHOD,
         markdown_table(["Claim", "Check", "Holds", "Ours"], "llll", rows),
     ]
 
@@ -352,6 +381,19 @@ def _extension_section(R: Results) -> str:
 
 
 # ----------------------------------------------------------------------------- comparison cells
+
+
+def _claim_counts(qualitative: list[dict]) -> str:
+    """The qualitative verdicts in one phrase: "23 of 24 hold literally; 1 within MC error; 0
+    do not hold" (and how many no rule checks, if any)."""
+    checked = [q for q in qualitative if q["verdict"] is not None]
+    n = {v: sum(1 for q in checked if q["verdict"] == v) for v in (HOLDS, WITHIN_MC, FAILS)}
+    text = (
+        f"{n[HOLDS]} of {len(checked)} hold literally; {n[WITHIN_MC]} within Monte Carlo "
+        f"error, not literally; {n[FAILS]} do not hold"
+    )
+    unchecked = len(qualitative) - len(checked)
+    return text + (f"; {unchecked} not checked" if unchecked else "")
 
 
 def _count(cs: list[Comparison]) -> tuple[int, int]:

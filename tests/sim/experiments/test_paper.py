@@ -29,6 +29,7 @@ from sim.experiments.paper import PaperConfig
 from sim.io.results import load_results
 from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
+from sim.report.claims import FAILS, HOLDS, WITHIN_MC
 from sim.stats import metrics
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -300,6 +301,69 @@ def test_every_claim_is_compared_and_every_qualitative_claim_checked(quick_run):
     for q in report.check_qualitative(results, numbers):
         assert q["holds"] is not None, q["id"]
         assert q["ours"]
+
+
+def _verdicts(doc: dict, numbers: dict) -> dict:
+    return {q["id"]: q for q in report.check_qualitative(doc, numbers)}
+
+
+def test_qualitative_claims_are_judged_on_their_literal_words(quick_run):
+    """ "The oracle remains within 0.03 percentage points of the target 95% coverage": an
+    oracle 0.02 pp off holds, 0.037 pp off misses literally but within Monte Carlo error,
+    1 pp off does not hold; so for the components' "within 0.06 percentage points"."""
+    results = load_results(quick_run[0])
+    numbers = report.load_paper_numbers()
+
+    def oracle_off_by(deviation):
+        doc = copy.deepcopy(results)
+        for row in doc["openloop"]:
+            if row["interface"] == "oracle":
+                row["coverage"]["0.95"] = 0.95 + (deviation if row["rho"] == 0.9 else 0.0)
+        return doc
+
+    def component_off_by(deviation):
+        doc = copy.deepcopy(results)
+        for comp in doc["components"]:
+            for module in ("position", "velocity"):
+                comp[module] = {lv: float(lv) for lv in comp[module]}
+            comp["velocity"]["0.95"] += deviation if comp["rho"] == -0.3 else 0.0
+        return doc
+
+    cases = (
+        ("oracle_calibrated_all_rho", oracle_off_by, (0.0002, 0.00037, 0.01)),
+        ("component_marginals_invariant_in_rho", component_off_by, (0.0005, 0.0007, 0.01)),
+    )
+    for claim, perturbed, deviations in cases:
+        for deviation, expected in zip(deviations, (HOLDS, WITHIN_MC, FAILS), strict=True):
+            q = _verdicts(perturbed(deviation), numbers)[claim]
+            assert q["verdict"] == expected, (claim, deviation, q["ours"])
+            assert q["holds"] == (expected == HOLDS) and q["within_mc"] == (expected != FAILS)
+    # the quick run's own oracle is 0.26 pp off: within its Monte Carlo error, not literally
+    q = _verdicts(results, numbers)["oracle_calibrated_all_rho"]
+    assert q["verdict"] == WITHIN_MC and q["holds"] is False
+
+
+def test_summaries_count_literal_and_monte_carlo_verdicts_apart(quick_run):
+    """summary.md and report.md say how many claims hold literally and how many only within
+    Monte Carlo error, and the qualitative table marks the latter so."""
+    out, _ = quick_run
+    results = load_results(out)
+    qualitative = report.check_qualitative(results, report.load_paper_numbers())
+    counts = {v: sum(q["verdict"] == v for q in qualitative) for v in (HOLDS, WITHIN_MC, FAILS)}
+    assert counts[WITHIN_MC] > 0 and sum(counts.values()) == len(qualitative)
+    for q in qualitative:
+        assert q["within_mc"] or not q["holds"], q["id"]  # literal implies within MC error
+    phrase = (
+        f"{counts[HOLDS]} of {len(qualitative)} hold literally; {counts[WITHIN_MC]} within "
+        f"Monte Carlo error, not literally; {counts[FAILS]} do not hold"
+    )
+    assert phrase in (out / "summary.md").read_text()
+    text = (out / "report.md").read_text()
+    assert phrase in text
+    row = next(
+        line for line in text.splitlines() if line.startswith("| `oracle_calibrated_all_rho`")
+    )
+    assert "holds within Monte Carlo error, not literally" in row
 
 
 # ----------------------------------------------------------------------------- the numbers
