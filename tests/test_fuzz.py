@@ -429,6 +429,8 @@ audit_options = st.lists(
             ["--sigmas", "s,fit"],
             ["--sigmas", "0.3,0.2"],
             ["--group-by", "g"],
+            ["--group-by", "e_v"],
+            ["--sigmas", "fit"],
             ["--horizon", "0,3"],
             ["--weights", "1,2"],
             ["--drop-missing"],
@@ -469,6 +471,11 @@ def parquet_tables(draw) -> pa.Table:
         "bool": lambda: pa.array(rng.random(n) < 0.5),
         "list": lambda: pa.array([[1.0, 2.0]] * n),
         "huge": lambda: pa.array(rng.normal(size=n) * 1e300),
+        "tiny": lambda: pa.array(rng.normal(size=n) * 1e-300),
+        "bigint": lambda: pa.array(rng.integers(-(2**62), 2**62, n)),
+        "uint64": lambda: pa.array(rng.integers(0, 2**63, n).astype(np.uint64) * np.uint64(2)),
+        "bytes": lambda: pa.array([bytes(rng.integers(0, 256, 3).tolist()) for _ in range(n)]),
+        "struct": lambda: pa.array([{"x": float(x)} for x in rng.normal(size=n)]),
     }
     names = draw(st.lists(st.sampled_from(COLUMNS), min_size=1, max_size=4, unique=True))
     return pa.table({name: kinds[draw(st.sampled_from(sorted(kinds)))]() for name in names})

@@ -41,7 +41,7 @@ import numpy as np
 # scipy.special, not scipy.stats: the distribution functions without its import time
 from scipy.special import stdtr
 
-from sim.audit.config import AuditConfig, Composition
+from sim.audit.config import MAGNITUDE_RANGE, AuditConfig, Composition
 from sim.audit.coverage import (
     composed_errors,
     composition_statistics,
@@ -51,7 +51,7 @@ from sim.audit.coverage import (
     wilson_by_level,
 )
 from sim.audit.dependence import Dependence, dependence, homogeneity
-from sim.audit.logs import MIN_ROWS, AuditLog
+from sim.audit.logs import MIN_ROWS, AuditLog, too_small
 from sim.audit.recommendation import recommendation
 from sim.audit.text import p_clause
 from sim.model.randomness import Stream, generator
@@ -252,6 +252,13 @@ def _analyse_groups(config: AuditConfig, log: AuditLog, curves: bool):
         if constant:
             warnings.append(
                 f"group {config.group_by} = {label}: {', '.join(constant)} constant: not audited"
+            )
+            continue
+        small = [config.modules[i] for i in too_small(e)]
+        if small:  # the pooled log is in range, this group's errors are not
+            warnings.append(
+                f"group {config.group_by} = {label}: {', '.join(small)} errors below the "
+                f"audit's range {MAGNITUDE_RANGE} in magnitude: not audited"
             )
             continue
         analyses.append(

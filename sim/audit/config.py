@@ -18,6 +18,16 @@ CONFIDENCE = 0.95  # confidence of every interval the audit reports
 SIGNIFICANCE = 0.05  # level of the dependence and homogeneity decisions
 TOLERANCE_PROBABILITY = 0.90  # the small-sample warning's target P(within tolerance)
 
+# The magnitudes the audit computes with. Its composed variances are products of up to six
+# factors (weights, sigmas, standardised errors), summed over rows; with every value the
+# log or the options give inside SMALLEST..LARGEST, every intermediate stays within about
+# 1e-250..1e250, far inside the doubles' 1e-308..1e308, so no square overflows to inf or
+# underflows to 0. Outside it a log is refused (the column and this range named), never
+# audited into NaN.
+SMALLEST = 1e-30  # floor of every |sigma| and |nonzero weight|, and of a module's largest |error|
+LARGEST = 1e30  # largest |value| of any column the audit reads, and of any weight or sigma
+MAGNITUDE_RANGE = f"{SMALLEST:g} to {LARGEST:g}"  # the range as messages write it
+
 
 @dataclass(frozen=True)
 class Composition:
@@ -127,15 +137,37 @@ def _module_columns(errors, estimate, truth):
     return est, None, est, tru
 
 
+def in_magnitude_range(value: float, zero: bool = False) -> bool:
+    """Whether |value| lies in SMALLEST..LARGEST (or is 0, when `zero` allows it)."""
+    return (zero and value == 0) or SMALLEST <= abs(value) <= LARGEST
+
+
+def _check_magnitude(option: str, text: str, value: float, zero: bool) -> None:
+    if not in_magnitude_range(value, zero):
+        what = "0 or a magnitude" if zero else "a magnitude"
+        raise UsageError(
+            f"{option}: {text} is outside the audit's range ({what} from {MAGNITUDE_RANGE})"
+        )
+
+
 def _sigma_texts(sigmas: str | None, modules) -> tuple[str, ...] | None:
-    """Per module the --sigmas entry as written, or None (fit every module)."""
+    """Per module the --sigmas entry as written, or None (fit every module).
+
+    'fit' alone fits every module. Entries may repeat: two modules may declare one sigma or
+    read one column.
+    """
     if sigmas is None:
         return None
-    texts = _columns("--sigmas", sigmas) if sigmas.strip() else ()
+    texts = tuple(t.strip() for t in sigmas.split(",")) if sigmas.strip() else ()
+    if any(t == "" for t in texts):
+        raise UsageError(f"--sigmas: '{sigmas}' is not a comma-separated list of entries")
+    if len(texts) == 1 and texts[0].lower() == "fit":
+        return ("fit",) * len(modules)
     if len(texts) != len(modules):
+        entries = "entry" if len(texts) == 1 else "entries"
         raise UsageError(
-            f"--sigmas: {len(texts)} entries for {len(modules)} modules "
-            f"({', '.join(modules)}); give a column, a number or 'fit' for each"
+            f"--sigmas: {len(texts)} {entries} for {len(modules)} modules "
+            f"({', '.join(modules)}); give a column, a number or 'fit' for each, or 'fit' alone"
         )
     return texts
 
@@ -148,6 +180,8 @@ def _weight_vectors(texts: list[str], k: int, modules) -> tuple[tuple[float, ...
             if not part.strip() or any(t == "" for t in entries):
                 raise UsageError(f"--weights: '{text}' is not a list of numbers W,W,... per ';'")
             w = tuple(opt.number("--weights", t) for t in entries)
+            for t, x in zip(entries, w, strict=True):
+                _check_magnitude("--weights", t, x, zero=True)
             if len(w) != k:
                 raise UsageError(
                     f"--weights: '{part.strip()}' has {len(w)} weights for {k} modules "
@@ -175,7 +209,9 @@ def _compositions(horizon: str | None, weights: list[str] | None, modules):
         )
     if k != 2:
         raise UsageError(f"--horizon: composes two modules (e1 + h e2), got {k}; use --weights")
-    horizons = opt.number_list("--horizon", horizon if horizon is not None else "3.0")[0]
+    horizons, texts = opt.number_list("--horizon", horizon if horizon is not None else "3.0")
+    for t, h in zip(texts, horizons, strict=True):
+        _check_magnitude("--horizon", t, h, zero=True)
     return horizons, tuple((1.0, h) for h in horizons)
 
 

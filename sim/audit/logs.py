@@ -3,17 +3,28 @@
 from __future__ import annotations
 
 import csv
+import hashlib
+import io
 import math
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sim.audit.config import AuditConfig
+from sim.audit.config import (
+    LARGEST,
+    MAGNITUDE_RANGE,
+    SMALLEST,
+    AuditConfig,
+    in_magnitude_range,
+)
 from sim.errors import UsageError
 
 MIN_ROWS = 10  # fewest complete rows an audit (or a group) accepts [rows]
+MAX_PIPE_BYTES = 1 << 31  # most bytes read from a pipe, which is held in memory [bytes]
+FIFO_WAIT = 2.0  # how long a FIFO that no writer has opened is waited for [s]
 
 
 @dataclass(frozen=True)
@@ -31,6 +42,8 @@ class AuditLog:
         groups: Per row the index of its group in `group_labels`, or None without
             --group-by.
         group_labels: The groups' labels (the column's values as text), in audit order.
+        sha256: SHA-256 of the bytes read from a pipe (which cannot be read again), or None
+            for a regular file.
     """
 
     path: str
@@ -42,17 +55,112 @@ class AuditLog:
     sigma_source: tuple[str, ...]
     groups: np.ndarray | None = None
     group_labels: tuple[str, ...] = ()
+    sha256: str | None = None
 
     @property
     def n(self) -> int:
         return self.errors.shape[0]
 
 
-def _check_file(path: Path) -> None:
-    if not path.exists():
-        raise UsageError(f"FILE: '{path}' does not exist")
-    if path.is_dir():
+@dataclass(frozen=True)
+class _Source:
+    """Where a log's bytes are: a regular file, read by path, or a pipe, read once.
+
+    Attributes:
+        path: The path as given (for messages).
+        data: The bytes of a pipe or FIFO, or None for a regular file.
+    """
+
+    path: Path
+    data: bytes | None = None
+
+    def binary(self):
+        """A binary file object at the start of the log."""
+        return open(self.path, "rb") if self.data is None else io.BytesIO(self.data)
+
+    def arrow(self):
+        """What pyarrow reads: the path, or a buffer of the pipe's bytes."""
+        if self.data is None:
+            return self.path
+        import pyarrow as pa
+
+        return pa.BufferReader(self.data)
+
+
+def _kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISSOCK, "socket"),
+    ):
+        if test(mode):
+            return name
+    return "special file"
+
+
+def _read_pipe(path: Path) -> bytes:
+    """Every byte of a pipe or FIFO, read once (its header cannot be read twice).
+
+    The FIFO is opened without blocking, so that one no writer has opened gives one line
+    after FIFO_WAIT instead of a hang; a writer that is connected is read to its end.
+    """
+    import select
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise UsageError(f"FILE: cannot read '{path}' ({exc.strerror})") from None
+    try:
+        try:
+            first = os.read(fd, 1 << 16)
+        except BlockingIOError:  # a writer is connected and has not written yet
+            first = None
+        if first == b"":  # no writer yet: wait a little for one to connect and write
+            if not select.select([fd], [], [], FIFO_WAIT)[0]:
+                raise UsageError(
+                    f"FILE: '{path}' is a pipe or FIFO that gave no data within "
+                    f"{FIFO_WAIT:g} s (nothing writes to it)"
+                )
+            first = None
+        os.set_blocking(fd, True)
+        chunks = [first] if first else []
+        total = len(first or b"")
+        while chunk := os.read(fd, 1 << 20):
+            total += len(chunk)
+            if total > MAX_PIPE_BYTES:
+                raise UsageError(
+                    f"FILE: the pipe '{path}' gives more than {MAX_PIPE_BYTES >> 30} GiB; "
+                    "write the log to a file and audit that"
+                )
+            chunks.append(chunk)
+    except OSError as exc:
+        raise UsageError(f"FILE: cannot read '{path}' ({exc.strerror})") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if not data:
+        raise UsageError(f"FILE: '{path}' is a pipe or FIFO that gave no data")
+    return data
+
+
+def _open_log(path: Path) -> _Source:
+    """The log at `path`: a regular file, or a pipe or FIFO (read once, into memory).
+
+    Raises:
+        UsageError: a missing, unreadable or empty file, a directory, a device or a socket.
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        raise UsageError(f"FILE: '{path}' does not exist") from None
+    except OSError as exc:
+        raise UsageError(f"FILE: cannot read '{path}' ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
         raise UsageError(f"FILE: '{path}' is a directory, not a log file")
+    if stat.S_ISFIFO(mode):
+        return _Source(path, _read_pipe(path))
+    if not stat.S_ISREG(mode):
+        raise UsageError(f"FILE: '{path}' is a {_kind(mode)}, not a log file")
     try:
         with open(path, "rb") as f:
             head = f.read(1)
@@ -60,12 +168,13 @@ def _check_file(path: Path) -> None:
         raise UsageError(f"FILE: cannot read '{path}' ({exc.strerror})") from None
     if not head:
         raise UsageError(f"FILE: '{path}' is empty")
+    return _Source(path)
 
 
-def _file_format(path: Path) -> str:
-    if path.suffix.lower() in (".parquet", ".pq"):
+def _file_format(source: _Source) -> str:
+    if source.path.suffix.lower() in (".parquet", ".pq"):
         return "parquet"
-    with open(path, "rb") as f:
+    with source.binary() as f:
         return "parquet" if f.read(4) == b"PAR1" else "csv"
 
 
@@ -74,11 +183,12 @@ def _first_line(message: str) -> str:
     return lines[0] if lines else type(message).__name__
 
 
-def _csv_header(path: Path) -> list[str]:
+def _csv_header(source: _Source) -> list[str]:
+    path = source.path
     try:
         # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first name,
         # as for pyarrow, which reads the data
-        with open(path, encoding="utf-8-sig", newline="") as f:
+        with io.TextIOWrapper(source.binary(), encoding="utf-8-sig", newline="") as f:
             line = f.readline(1 << 20)
     except UnicodeDecodeError:
         raise UsageError(f"FILE: '{path}' is neither Parquet nor UTF-8 CSV") from None
@@ -91,17 +201,19 @@ def _csv_header(path: Path) -> list[str]:
     return names
 
 
-def _header_names(path: Path, fmt: str) -> list[str]:
+def _header_names(source: _Source, fmt: str) -> list[str]:
     """The log's column names (Parquet schema or CSV header line)."""
     if fmt == "parquet":
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         try:
-            return list(pq.read_schema(path).names)
+            return list(pq.read_schema(source.arrow()).names)
         except (pa.ArrowException, OSError) as exc:
-            raise UsageError(f"FILE: cannot read '{path}' as Parquet: {_first_line(exc)}") from None
-    return _csv_header(path)
+            raise UsageError(
+                f"FILE: cannot read '{source.path}' as Parquet: {_first_line(exc)}"
+            ) from None
+    return _csv_header(source)
 
 
 def _available(names) -> str:
@@ -121,22 +233,39 @@ def _first_non_numeric(values) -> tuple[int, str] | None:
     return None
 
 
-def _read_table(path: Path, fmt: str, numeric: dict[str, str], group: str | None):
+def _is_number_type(t) -> bool:
+    import pyarrow as pa
+
+    return (
+        pa.types.is_integer(t)
+        or pa.types.is_floating(t)
+        or pa.types.is_decimal(t)
+        or pa.types.is_null(t)
+    )
+
+
+def _read_table(source: _Source, fmt: str, numeric: dict[str, str], group: str | None):
     """Read the needed columns; `numeric` maps column -> option that asked for it."""
     import pyarrow as pa
 
+    path = source.path
+    if group is not None and group in numeric:
+        raise UsageError(
+            f"--group-by: column '{group}' is audited as numbers ({numeric[group]}); group by "
+            "a column that labels the rows (a regime, a run)"
+        )
     needed = list(dict.fromkeys([*numeric, *([group] if group else [])]))
-    names = _header_names(path, fmt)
+    names = _header_names(source, fmt)
     for col, option in [*numeric.items(), *([(group, "--group-by")] if group else [])]:
         if col not in names:
             raise UsageError(
                 f"{option}: column '{col}' is not in '{path}'; available: {_available(names)}"
             )
     try:
-        table = _read_columns(path, fmt, needed, numeric, group)
+        table = _read_columns(source, fmt, needed, numeric, group)
     except pa.ArrowInvalid as exc:
         if fmt == "csv" and "conversion error" in str(exc):
-            _diagnose_csv_numbers(path, numeric)
+            _diagnose_csv_numbers(source, numeric)
         raise UsageError(
             f"FILE: cannot read '{path}' as {fmt.upper() if fmt == 'csv' else 'Parquet'}: "
             f"{_first_line(exc)}"
@@ -147,41 +276,54 @@ def _read_table(path: Path, fmt: str, numeric: dict[str, str], group: str | None
         raise UsageError(f"FILE: '{path}' has a header but no data rows")
     for col, option in numeric.items():
         t = table.column(col).type
-        if not (pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_null(t)):
+        if not _is_number_type(t):
             found = _first_non_numeric(table.column(col).to_pylist())
             where = f": data row {found[0] + 1} holds '{found[1]}'" if found else ""
             raise UsageError(f"{option}: column '{col}' is not numeric (type {t}){where}")
     return table
 
 
-def _read_columns(path: Path, fmt: str, needed: list[str], numeric, group: str | None):
+def _csv_null_values() -> list[str]:
+    """pyarrow's spellings of a missing CSV value, less those of NaN: a literal 'nan' is
+    read as NaN and counted as NaN, not as missing."""
+    import pyarrow.csv as pacsv
+
+    return [v for v in pacsv.ConvertOptions().null_values if v.lower().lstrip("-") != "nan"]
+
+
+def _read_columns(source: _Source, fmt: str, needed: list[str], numeric, group: str | None):
     """The pyarrow table of the needed columns (CSV: numbers as float64, the group as text)."""
     import pyarrow as pa
 
     if fmt == "parquet":
         import pyarrow.parquet as pq
 
-        return pq.read_table(path, columns=needed)
+        return pq.read_table(source.arrow(), columns=needed)
     import pyarrow.csv as pacsv
 
     types = {c: pa.float64() for c in numeric}
     if group:
         types[group] = pa.string()
     return pacsv.read_csv(
-        path,
-        convert_options=pacsv.ConvertOptions(include_columns=needed, column_types=types),
+        source.arrow(),
+        convert_options=pacsv.ConvertOptions(
+            include_columns=needed, column_types=types, null_values=_csv_null_values()
+        ),
     )
 
 
-def _diagnose_csv_numbers(path: Path, numeric: dict[str, str]) -> None:
+def _diagnose_csv_numbers(source: _Source, numeric: dict[str, str]) -> None:
     """Name the first non-numeric value of a numeric CSV column (the slow path of errors)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
     table = pacsv.read_csv(
-        path,
+        source.arrow(),
         convert_options=pacsv.ConvertOptions(
-            include_columns=list(numeric), column_types={c: pa.string() for c in numeric}
+            include_columns=list(numeric),
+            column_types={c: pa.string() for c in numeric},
+            null_values=_csv_null_values(),
+            strings_can_be_null=True,
         ),
     )
     for col, option in numeric.items():
@@ -193,11 +335,46 @@ def _diagnose_csv_numbers(path: Path, numeric: dict[str, str]) -> None:
             )
 
 
-def _float_column(table, col: str) -> np.ndarray:
+def _as_doubles(column) -> np.ndarray:
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    return np.asarray(pc.cast(table.column(col), pa.float64()).to_numpy(), dtype=float)
+    # unsafe: an integer beyond 2^53 (or a decimal) becomes the nearest double, as a
+    # double's arithmetic would round it anyway
+    doubles = pc.cast(column, pa.float64(), safe=False)
+    return np.asarray(doubles.to_numpy(zero_copy_only=False), dtype=float)
+
+
+def _float_column(table, col: str) -> np.ndarray:
+    return _as_doubles(table.column(col))
+
+
+def _group_text(column, col: str):
+    """The group column as text, or one line saying why its values cannot be labels."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if pa.types.is_string(column.type):
+        return column
+    try:
+        return pc.cast(column, pa.string())
+    except pa.ArrowInvalid:
+        # binary values that are not UTF-8: labels are text, in tables and JSON alike
+        for i, v in enumerate(column.to_pylist()):
+            if isinstance(v, bytes):
+                try:
+                    v.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise UsageError(
+                        f"--group-by: column '{col}' holds bytes that are not UTF-8 text "
+                        f"(data row {i + 1}); group labels are text"
+                    ) from None
+        raise UsageError(f"--group-by: column '{col}' cannot be read as text labels") from None
+    except (pa.ArrowNotImplementedError, pa.ArrowTypeError):
+        raise UsageError(
+            f"--group-by: column '{col}' (type {column.type}) cannot label groups; group "
+            "labels are text, numbers, booleans or dates"
+        ) from None
 
 
 def _group_codes(table, col: str) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -208,9 +385,7 @@ def _group_codes(table, col: str) -> tuple[np.ndarray, tuple[str, ...]]:
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    column = table.column(col)
-    if not pa.types.is_string(column.type):
-        column = pc.cast(column, pa.string())
+    column = _group_text(table.column(col), col)
     labels = [v for v in pc.unique(column).to_pylist() if v is not None]
     try:
         labels.sort(key=float)
@@ -232,7 +407,7 @@ def _numeric_columns(config: AuditConfig) -> dict[str, str]:
     return numeric
 
 
-def _sigma_plan(config: AuditConfig, path: Path, fmt: str) -> list[tuple[str, object]]:
+def _sigma_plan(config: AuditConfig, source: _Source, fmt: str) -> list[tuple[str, object]]:
     """Per module (source, column or value): ("reported", column), ("declared", sigma) or
     ("fitted", None).
 
@@ -241,7 +416,7 @@ def _sigma_plan(config: AuditConfig, path: Path, fmt: str) -> list[tuple[str, ob
     """
     if config.sigmas is None:
         return [("fitted", None)] * len(config.modules)
-    names = _header_names(path, fmt)
+    names = _header_names(source, fmt)
     plan: list[tuple[str, object]] = []
     for text in config.sigmas:
         if text in names:
@@ -253,22 +428,43 @@ def _sigma_plan(config: AuditConfig, path: Path, fmt: str) -> list[tuple[str, ob
                 value = float(text)
             except ValueError:
                 raise UsageError(
-                    f"--sigmas: '{text}' is not a column of '{path}', a number or 'fit'; "
-                    f"available columns: {_available(names)}"
+                    f"--sigmas: '{text}' is not a column of '{source.path}', a number or "
+                    f"'fit'; available columns: {_available(names)}"
                 ) from None
             if not (math.isfinite(value) and value > 0):
                 raise UsageError(f"--sigmas: {text} is not a positive finite sigma")
+            if not in_magnitude_range(value):
+                raise UsageError(
+                    f"--sigmas: {text} is outside the audit's range (a magnitude from "
+                    f"{MAGNITUDE_RANGE})"
+                )
             plan.append(("declared", value))
     return plan
 
 
-def _errors_and_sigmas(config: AuditConfig, columns: dict, sigma_plan: list):
+def _difference(table, columns: dict, estimate: str, truth: str) -> np.ndarray:
+    """estimate - truth: formed in integers when both columns hold integers (exact beyond
+    2^53, where doubles would round both and lose the error), then as doubles."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    a, b = table.column(estimate), table.column(truth)
+    if pa.types.is_integer(a.type) and pa.types.is_integer(b.type):
+        exact = pa.decimal128(20, 0)  # holds every int64 and uint64 value
+        return _as_doubles(pc.subtract(pc.cast(a, exact), pc.cast(b, exact)))
+    return columns[estimate] - columns[truth]
+
+
+def _errors_and_sigmas(config: AuditConfig, table, columns: dict, sigma_plan: list):
     """(errors, sigma), each (n, k): estimate minus truth, and the per-row sigmas (NaN: fit)."""
     if config.errors is not None:
         errors = np.stack([columns[c] for c in config.errors], axis=1)
     else:
         errors = np.stack(
-            [columns[e] - columns[t] for e, t in zip(config.estimate, config.truth, strict=True)],
+            [
+                _difference(table, columns, e, t)
+                for e, t in zip(config.estimate, config.truth, strict=True)
+            ],
             axis=1,
         )
     sigma = np.full(errors.shape, np.nan)
@@ -284,24 +480,52 @@ def _count_text(counts: dict[str, int]) -> str:
     return ", ".join(f"{n} {what}" for what, n in counts.items() if n)
 
 
+def _out_of_range(col: str, option: str, x: np.ndarray, is_sigma: bool) -> tuple[int, int]:
+    """(values beyond LARGEST, sigmas below SMALLEST) of one column; a column that holds
+    no usable value inside the range is refused as a whole (its units, not a few rows)."""
+    with np.errstate(invalid="ignore"):
+        usable = np.isfinite(x) & (x > 0) if is_sigma else np.isfinite(x)
+        large = usable & (np.abs(x) > LARGEST)
+        small = usable & (x < SMALLEST) if is_sigma else np.zeros_like(usable)
+    out = large | small
+    if out.any() and not (usable & ~out).any():
+        extreme = np.max(np.abs(x[large])) if large.any() else np.min(x[small])
+        side = "up to" if large.any() else "down to"
+        what = "sigmas" if is_sigma else "values"
+        raise UsageError(
+            f"{option}: column '{col}' holds {what} {side} {extreme:.3g} in magnitude, outside "
+            f"the audit's range {MAGNITUDE_RANGE}: rescale it (other units)"
+        )
+    return int(np.count_nonzero(large)), int(np.count_nonzero(small))
+
+
 def _invalid_rows(config: AuditConfig, table, columns: dict, numeric: dict[str, str], groups):
     """(per row: has an invalid value, one text per column that has some)."""
     bad = np.zeros(table.num_rows, dtype=bool)
     problems = []
     for col in numeric:
         x = columns[col]
+        is_sigma = numeric[col] == "--sigmas" and col not in (config.errors or ())
         missing = int(table.column(col).null_count)
         nan = int(np.count_nonzero(np.isnan(x))) - missing
         inf = int(np.count_nonzero(np.isinf(x)))
+        large, small = _out_of_range(col, numeric[col], x, is_sigma)
         nonpositive = 0
-        if numeric[col] == "--sigmas" and col not in (config.errors or ()):
-            with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"):
+            if is_sigma:
                 not_positive = x <= 0
-            nonpositive = int(np.count_nonzero(not_positive))
-            bad |= not_positive
-        bad |= ~np.isfinite(x)
+                nonpositive = int(np.count_nonzero(not_positive))
+                bad |= x < SMALLEST  # the non-positive ones too
+            bad |= ~np.isfinite(x) | (np.abs(x) > LARGEST)
         text = _count_text(
-            {"missing": missing, "NaN": nan, "infinite": inf, "non-positive sigma": nonpositive}
+            {
+                "missing": missing,
+                "NaN": nan,
+                "infinite": inf,
+                f"beyond {LARGEST:g}": large,
+                "non-positive sigma": nonpositive,
+                f"sigma below {SMALLEST:g}": small,
+            }
         )
         if text:
             problems.append(f"{col}: {text}")
@@ -313,46 +537,63 @@ def _invalid_rows(config: AuditConfig, table, columns: dict, numeric: dict[str, 
     return bad, problems
 
 
+def too_small(errors: np.ndarray) -> list[int]:
+    """The modules (column indices) whose largest |error| is below SMALLEST."""
+    return [i for i in range(errors.shape[1]) if not np.max(np.abs(errors[:, i])) >= SMALLEST]
+
+
+def _error_name(config: AuditConfig, i: int) -> str:
+    if config.errors is not None:
+        return f"column '{config.modules[i]}'"
+    return f"errors {config.estimate[i]} - {config.truth[i]}"
+
+
 def _check_errors(config: AuditConfig, path: Path, errors: np.ndarray, n_read: int) -> None:
-    """Enough complete rows, and no module whose errors are one constant."""
+    """Enough complete rows, no module whose errors are one constant or all below SMALLEST."""
     if errors.shape[0] < MIN_ROWS:
         raise UsageError(
             f"FILE: '{path}' has {errors.shape[0]} complete rows (of {n_read}); "
             f"the audit needs at least {MIN_ROWS}"
         )
-    for i, module in enumerate(config.modules):
+    for i in range(len(config.modules)):
         if np.all(errors[:, i] == errors[0, i]):
-            what = (
-                f"column '{module}'"
-                if config.errors is not None
-                else f"errors {config.estimate[i]} - {config.truth[i]}"
-            )
             raise UsageError(
-                f"FILE: {what} is constant (every complete row holds {errors[0, i]:g}): "
-                "it carries no error information"
+                f"FILE: {_error_name(config, i)} is constant (every complete row holds "
+                f"{errors[0, i]:g}): it carries no error information"
             )
+    for i in too_small(errors):
+        option = "--errors" if config.errors is not None else "--estimate"
+        largest = float(np.max(np.abs(errors[:, i])))
+        raise UsageError(
+            f"{option}: {_error_name(config, i)} holds errors no larger than {largest:.3g} in "
+            f"magnitude, below the audit's range {MAGNITUDE_RANGE}: rescale it (other units)"
+        )
 
 
 def load_log(config: AuditConfig) -> AuditLog:
     """Read and check the columns of `config.file` (the file is only read, never written).
 
+    A regular file is read by path; a pipe or FIFO (`composim audit <(zcat log.csv.gz)`)
+    is read once, into memory.
+
     Raises:
-        UsageError: missing or unreadable file, missing or non-numeric columns, missing or
-            non-finite values (unless drop_missing), fewer than MIN_ROWS complete rows,
+        UsageError: missing or unreadable file, a directory, device or socket, missing or
+            non-numeric columns, missing or non-finite values (unless drop_missing),
+            values outside the audit's magnitude range, fewer than MIN_ROWS complete rows,
             constant error columns.
     """
     path = Path(config.file)
-    _check_file(path)
-    fmt = _file_format(path)
+    source = _open_log(path)
+    fmt = _file_format(source)
     numeric = _numeric_columns(config)
-    sigma_plan = _sigma_plan(config, path, fmt)
-    for source, column in sigma_plan:
-        if source == "reported":
+    sigma_plan = _sigma_plan(config, source, fmt)
+    for kind, column in sigma_plan:
+        if kind == "reported":
             numeric.setdefault(column, "--sigmas")
-    table = _read_table(path, fmt, numeric, config.group_by)
+    table = _read_table(source, fmt, numeric, config.group_by)
     n_read = table.num_rows
     columns = {c: _float_column(table, c) for c in numeric}
-    errors, sigma = _errors_and_sigmas(config, columns, sigma_plan)
+    errors, sigma = _errors_and_sigmas(config, table, columns, sigma_plan)
     groups, labels = _group_codes(table, config.group_by) if config.group_by else (None, ())
     bad, problems = _invalid_rows(config, table, columns, numeric, groups)
     n_bad = int(bad.sum())
@@ -376,6 +617,7 @@ def load_log(config: AuditConfig) -> AuditLog:
         sigma_source=tuple(s for s, _ in sigma_plan),
         groups=groups,
         group_labels=labels,
+        sha256=None if source.data is None else hashlib.sha256(source.data).hexdigest(),
     )
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from sim.audit.analysis import AuditResult
 from sim.audit.config import AuditConfig, Composition, target_level
 from sim.audit.logs import AuditLog
-from sim.audit.text import ci_text, format_p, p_clause
+from sim.audit.text import ci_text, format_p, p_clause, shown
 from sim.io.formats import Column, percent, to_table
 
 # the methods in short, written into every document's "notes" and into audit.md
@@ -172,8 +173,25 @@ def _warning_lines(document: dict) -> list[str]:
     return ["", "Warnings"] + [f"- {w}" for w in dict.fromkeys(warnings)]
 
 
+def _shown_document(value):
+    """The document with every text escaped for display (`shown`): group labels, column
+    names and the warnings that quote them come from the log."""
+    if isinstance(value, str):
+        return shown(value)
+    if isinstance(value, dict):
+        return {shown(k) if isinstance(k, str) else k: _shown_document(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_shown_document(v) for v in value]
+    return value
+
+
 def audit_table(document: dict) -> str:
-    """The audit for people: dependence and coverage, marginals, recommendations, notes."""
+    """The audit for people: dependence and coverage, marginals, recommendations, notes.
+
+    Text from the log is escaped (`shown`): a label holding an escape sequence or a line
+    break shows as ``\\x1b`` or ``\\n``, one table row per group.
+    """
+    document = _shown_document(document)
     config = document["config"]
     lv = target_level(config["levels"])
     inp = document["input"]
@@ -197,9 +215,18 @@ def audit_table(document: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _fence(text: str) -> str:
+    """A code fence longer than any run of backticks in `text`, which so cannot close it."""
+    longest = max((len(run) for run in re.findall(r"`+", text)), default=0)
+    return "`" * max(3, longest + 1)
+
+
 def audit_markdown(document: dict, figures: list[str]) -> str:
-    """audit.md: the table text, the methods and the figures."""
-    text = ["# composim audit", "", "```", audit_table(document).rstrip("\n"), "```", ""]
+    """audit.md: the table text (in a code block no label can close), the methods and the
+    figures."""
+    table = audit_table(document).rstrip("\n")
+    fence = _fence(table)
+    text = ["# composim audit", "", fence, table, fence, ""]
     text += ["## Methods", ""]
     text += [f"- **{key}**: {value}" for key, value in document["notes"].items()]
     if figures:

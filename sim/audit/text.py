@@ -1,6 +1,21 @@
-"""Numbers in the audit's sentences and tables: p-values, percentages and their intervals."""
+"""Text in the audit's sentences and tables: p-values, percentages, intervals and labels."""
 
 from __future__ import annotations
+
+import re
+
+# What a terminal or an editor acts on instead of showing: C0 and C1 controls (escape
+# sequences, line breaks, tabs), DEL, the line and paragraph separators, the zero-width
+# characters that make two labels look alike, and the bidirectional controls that reorder
+# what is shown ("Trojan Source").
+_UNSHOWN = re.compile(r"[\x00-\x1f\x7f-\x9f\u061c\u200b-\u200f\u2028-\u202e\u2060-\u2069\ufeff]")
+
+
+def shown(text) -> str:
+    """`text` with every character a terminal would act on written as its Python escape
+    (``\\x1b``, ``\\n``, ``\\u202e``): text from a log (group labels, column names) is
+    displayed, never obeyed."""
+    return _UNSHOWN.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
 
 
 def format_p(p: float) -> str:

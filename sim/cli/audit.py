@@ -65,7 +65,9 @@ def cmd_audit(args) -> int:
         run.write_text("audit.json", to_json(document))
         run.write_text("audit.csv", to_csv(document["rows"]))
         run.write_text("audit.md", audit.audit_markdown(document, figures))
-        run.manifest["input"] = {"file": data.path, "sha256": sha256(Path(data.path))}
+        # a pipe was read once: its hash is of the bytes read, not of a second reading
+        digest = data.sha256 or sha256(Path(data.path))
+        run.manifest["input"] = {"file": data.path, "sha256": digest}
         run.timing("audit", elapsed)
         run.finish()
     return 0

@@ -23,6 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from sim.audit.text import shown
 from viz.figures.paper import RC, interface_style
 
 DPI = 130  # [dots per inch]
@@ -64,8 +65,19 @@ def _png(fig: Figure) -> bytes:
     return buffer.getvalue()
 
 
+def figure_text(text) -> str:
+    """Text from the log (a group label, a column name) as a figure shows it: control
+    characters escaped (`shown`) and '$' literal, never the start of a formula."""
+    return shown(text).replace("$", r"\$")
+
+
 def _group_name(label) -> str:
     return "all rows" if label is None else str(label)
+
+
+def _where(group_by, label) -> str:
+    """'all rows' or 'GROUP_BY = label', escaped for a title."""
+    return _group_name(label) if label is None else figure_text(f"{group_by} = {label}")
 
 
 def ellipse(covariance: np.ndarray, points: int = 200) -> np.ndarray:
@@ -102,8 +114,7 @@ def scatter_figure(details, modules, pair: tuple[int, int], group_by: str | None
                 linestyle=(0, (4, 2)),
             )
             rho = cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1])
-            where = _group_name(d.label) if d.label is None else f"{group_by} = {d.label}"
-            ax.set_title(f"{where} (n = {d.n})")
+            ax.set_title(f"{_where(group_by, d.label)} (n = {d.n})")
             ax.text(
                 0.03,
                 0.97,
@@ -114,8 +125,8 @@ def scatter_figure(details, modules, pair: tuple[int, int], group_by: str | None
                 bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5},
             )
             unit = " / sigma (standardised)" if d.standardised else " error"
-            ax.set_xlabel(f"{modules[i]}{unit}")
-            ax.set_ylabel(f"{modules[j]}{unit}")
+            ax.set_xlabel(f"{figure_text(modules[i])}{unit}")
+            ax.set_ylabel(f"{figure_text(modules[j])}{unit}")
             reach = np.vstack([fitted_ring, indep_ring])
             lim_x = 1.15 * np.max(np.abs(reach[:, 0]))
             lim_y = 1.15 * np.max(np.abs(reach[:, 1]))
@@ -183,8 +194,7 @@ def coverage_levels_figure(document: dict) -> Figure:
                         ecolor=color,
                         elinewidth=0.9,
                     )
-            where = _group_name(group) if group is None else f"{config['group_by']} = {group}"
-            ax.set_title(f"{where}, {_comp_label(row)}")
+            ax.set_title(f"{_where(config['group_by'], group)}, {_comp_label(row)}")
             ax.set_xlabel("nominal level")
             ax.set_ylabel("coverage")
             lo_all = min(
@@ -261,8 +271,7 @@ def coverage_horizon_figure(document: dict, details) -> Figure:
                 markeredgecolor=STYLES["independence"][0],
             )
             lowest = min(lowest, float(on_log.min()))
-            where = _group_name(d.label) if d.label is None else f"{config['group_by']} = {d.label}"
-            ax.set_title(f"{where} (n = {d.n})")
+            ax.set_title(f"{_where(config['group_by'], d.label)} (n = {d.n})")
             ax.set_ylabel(f"coverage at nominal {100 * c:g}%")
             if horizon_mode:
                 ax.set_xlabel("horizon h [s]")

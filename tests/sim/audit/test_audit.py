@@ -417,7 +417,7 @@ BAD_INPUT = {
         lambda d: ["audit", "x.csv", "--errors", "a,b,c"],
         "3 modules need --weights",
     ),
-    "sigmas-count": (lambda d: ["audit", "x.csv", "--sigmas", "s"], "1 entries for 2 modules"),
+    "sigmas-count": (lambda d: ["audit", "x.csv", "--sigmas", "s"], "1 entry for 2 modules"),
     "bad-sigma-entry": (
         lambda d: ["audit", str(_write(d / "s.csv", _rows(20))), "--sigmas", "sp,fit"],
         "'sp' is not a column",
