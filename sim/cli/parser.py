@@ -83,7 +83,11 @@ def _audit(sub) -> None:
     p.add_argument("--errors", help="error columns (estimate - truth) (default e_p,e_v)")
     p.add_argument("--estimate", help="estimate columns, one per module (with --truth)")
     p.add_argument("--truth", help="truth columns, paired with --estimate")
-    p.add_argument("--sigmas", help="per module: a column of reported sigmas, a number, or fit")
+    p.add_argument(
+        "--sigmas",
+        help="per module: a column of reported sigmas, a number, or fit; 'fit' alone fits "
+        "every module (the default)",
+    )
     p.add_argument("--horizon", help="two modules: horizons h [s] of e1 + h e2 (default 3.0)")
     p.add_argument(
         "--weights", action="append", help="weights W,W,... of sum w_i e_i; more: ';' or repeat"

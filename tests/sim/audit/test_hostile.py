@@ -508,3 +508,11 @@ def test_one_sigma_for_two_modules_is_one_grammatical_line(tmp_path, capsys):
     path = write(errors_table(), tmp_path / "l.csv")
     status, out, err = run_main(capsys, "audit", path, "--sigmas", "sigma_p")
     assert_one_line(status, out, err, "--sigmas: 1 entry for 2 modules (e_p, e_v)")
+
+
+def test_help_says_what_sigmas_fit_alone_means(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["audit", "--help"])
+    assert exit_.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "'fit' alone fits every module" in help_text
