@@ -52,6 +52,16 @@ STYLES = {
 }
 
 
+def error_bars(y, lo, hi) -> list[np.ndarray]:
+    """Matplotlib's (below, above) error-bar lengths of intervals [lo, hi] around y.
+
+    An interval need not contain its point (a percentile bootstrap interval, or a Wilson
+    bound that rounds just below a coverage of 1): the bar then ends at the point.
+    """
+    y = np.asarray(y, dtype=float)
+    return [np.maximum(y - np.asarray(lo), 0.0), np.maximum(np.asarray(hi) - y, 0.0)]
+
+
 def _new_figure(cols: int, rows: int) -> tuple[Figure, np.ndarray]:
     fig = Figure(figsize=(PANEL[0] * cols, PANEL[1] * rows + 0.55), layout="constrained")
     FigureCanvasAgg(fig)
@@ -189,7 +199,7 @@ def coverage_levels_figure(document: dict) -> Figure:
                     ax.errorbar(
                         x + dx,
                         y,
-                        yerr=[y - lo, hi - y],
+                        yerr=error_bars(y, lo, hi),
                         fmt="none",
                         ecolor=color,
                         elinewidth=0.9,
@@ -250,7 +260,7 @@ def coverage_horizon_figure(document: dict, details) -> Figure:
                 lowest = min(lowest, float(y.min()))
                 yerr = None
                 if all(ci is not None for ci in cis):
-                    yerr = [y - [ci[0] for ci in cis], [ci[1] for ci in cis] - y]
+                    yerr = error_bars(y, [ci[0] for ci in cis], [ci[1] for ci in cis])
                 ax.errorbar(
                     xs + dx,
                     y,

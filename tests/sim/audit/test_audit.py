@@ -468,3 +468,26 @@ def test_drop_missing_drops_and_says_so(tmp_path):
     assert document["input"]["rows_dropped"] == 3 and document["rows"][0]["n"] == 40
     assert any("dropped 3 of 43 rows" in w for w in document["warnings"])
     assert sha256(path) == before
+
+
+def test_small_groups_draw_their_figures(cli, tmp_path):
+    """Groups of 60 rows (coverage 1 at some levels, so an interval ends at or just below its
+    point) still draw every figure: the error bars end at the point instead of failing."""
+    rng = np.random.default_rng(3)
+    lines = ["e_p,e_v,regime"]
+    for g in range(5):
+        for a, b in rng.standard_normal((60, 2)):
+            lines.append(f"{0.3 * a},{0.2 * (0.5 * a + 0.8 * b)},g{g}")
+    log = tmp_path / "small.csv"
+    log.write_text("\n".join(lines) + "\n")
+    status, _, err = cli("audit", str(log), "--group-by", "regime", "--out", str(tmp_path / "run"))
+    assert status == 0, err
+    assert len(list((tmp_path / "run").glob("*.png"))) == 3
+
+
+def test_error_bars_never_negative():
+    from viz.figures.audit import error_bars
+
+    below, above = error_bars([1.0, 0.5], [0.97, 0.6], [0.9999999999999999, 0.7])
+    assert below.tolist() == pytest.approx([0.03, 0.0])
+    assert above.tolist() == pytest.approx([0.0, 0.2])
