@@ -85,14 +85,18 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
     longest = max(runs, key=lambda entry: len(entry["steps"]))["steps"]
     n = len(longest)
     for entity, component in [
-        ("/world/obstacle", "Boxes2D:centers"),
         ("/world/obstacle/estimate", "Points2D:positions"),
         ("/risk/alpha", "Scalars:scalars"),
         ("/errors/sample", "Points2D:positions"),
     ]:
         assert steps_of(rec, entity, component).tolist() == list(range(n)), entity
+    # the world has one more row, at step n: where the last move left it
+    direct = replay(PAPER_INTERFACES)
+    assert steps_of(rec, "/world/obstacle", "Boxes2D:centers").tolist() == list(range(n + 1))
     _, obstacle = rec.points("/world/obstacle", "Boxes2D:centers")
-    np.testing.assert_allclose(obstacle[:, 1], [s["obstacle_y"] for s in longest], **F32)
+    last = max(direct.runs.values(), key=lambda run: len(run.steps)).steps[-1]
+    ends = [s["obstacle_y"] for s in longest] + [last.obstacle_y_after]
+    np.testing.assert_allclose(obstacle[:, 1], ends, **F32)
     np.testing.assert_array_equal(obstacle[:, 0], 0.0)
     _, estimate = rec.points("/world/obstacle/estimate")
     np.testing.assert_allclose(estimate[:, 1], [s["y_hat"] for s in longest], **F32)
@@ -103,8 +107,8 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
     for name, entry in document["interfaces"].items():
         e, steps = entity_name(name), entry["steps"]
         k = list(range(len(steps)))
+        assert steps_of(rec, f"/world/{e}/robot", "Boxes2D:centers").tolist() == [*k, len(k)]
         for entity, component in [
-            (f"/world/{e}/robot", "Boxes2D:centers"),
             (f"/world/{e}/prediction", "Points2D:positions"),
             (f"/risk/{e}", "Scalars:scalars"),
             (f"/decision/{e}", "Scalars:scalars"),
@@ -116,7 +120,8 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
         np.testing.assert_array_equal(rec.scalars(f"/risk/{e}")[1], [s["risk"] for s in steps])
         np.testing.assert_array_equal(rec.scalars(f"/decision/{e}")[1], [s["go"] for s in steps])
         _, robot = rec.points(f"/world/{e}/robot", "Boxes2D:centers")
-        np.testing.assert_allclose(robot[:, 0], [s["robot_x"] for s in steps], **F32)
+        ends = [s["robot_x"] for s in steps] + [direct.runs[name].steps[-1].robot_x_after]
+        np.testing.assert_allclose(robot[:, 0], ends, **F32)
         np.testing.assert_array_equal(robot[:, 1], 0.0)
         _, mean = rec.points(f"/world/{e}/prediction")
         np.testing.assert_allclose(mean[:, 1], [s["pred_mean"] for s in steps], **F32)

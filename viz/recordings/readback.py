@@ -4,12 +4,14 @@
     steps, risk = rec.scalars("/risk/independence")          # steps int64, risk float64
     steps, pos = rec.points("/world/obstacle", "Boxes2D:centers")   # (n, 2) float32
     rec.properties["trial"]["seed"]
+    BlueprintLayout("trial.rrd").views                    # the stored default layout
 
 Entity paths read back with a leading '/'. Components are named `Archetype:field`.
 """
 
 from __future__ import annotations
 
+import uuid
 from collections import defaultdict
 from pathlib import Path
 
@@ -51,11 +53,12 @@ class RecordingData:
         return all(static for static, _ in self._batches[entity])
 
     def components(self, entity: str) -> set[str]:
+        """Names of the entity's data columns (`Archetype:field`, or a bare AnyValues name)."""
         return {
-            name
+            field.name
             for _, rb in self._batches[entity]
-            for name in rb.schema.names
-            if ":" in name and name != ROW_ID
+            for field in rb.schema
+            if (field.metadata or {}).get(b"rerun:kind") == b"data"
         }
 
     def column(self, entity: str, component: str, timeline: str = "step"):
@@ -118,3 +121,73 @@ class RecordingData:
                     v = rb.column(key)[rb.num_rows - 1].as_py()
                     out[name][key] = v[0] if isinstance(v, list) and len(v) == 1 else v
         return dict(out)
+
+
+class BlueprintLayout:
+    """The default blueprint stored in an .rrd file: its views and containers.
+
+    Attributes:
+        views: path -> {"class", "name", "origin", "queries", "properties"}; properties
+            maps a view property (VisualBounds2D, ScalarAxis, ...) to its components.
+        containers: path -> {"kind", "contents", "active_tab", "name"}.
+        root: Path of the root container.
+    """
+
+    def __init__(self, path: Path | str):
+        reader = rr.chunk.RrdReader(str(path))
+        rows: dict[str, dict] = defaultdict(dict)
+        for store in reader.blueprints():
+            for chunk in reader.stream(store=store):
+                rb = chunk.to_record_batch()
+                for name in rb.schema.names:
+                    if ":" in name and name != ROW_ID and rb.num_rows:
+                        rows[chunk.entity_path][name] = rb.column(name)[rb.num_rows - 1].as_py()
+        self.views, self.containers, self.root = {}, {}, None
+        for entity, values in rows.items():
+            if "ViewBlueprint:class_identifier" in values:
+                self.views[entity] = {
+                    "class": values["ViewBlueprint:class_identifier"][0],
+                    "name": (values.get("ViewBlueprint:display_name") or [None])[0],
+                    "origin": (values.get("ViewBlueprint:space_origin") or ["/"])[0],
+                    "queries": rows.get(f"{entity}/ViewContents", {}).get("ViewContents:query", []),
+                    "properties": {
+                        sub.rsplit("/", 1)[1]: v
+                        for sub, v in rows.items()
+                        if sub.startswith(f"{entity}/") and not sub.endswith("/ViewContents")
+                    },
+                }
+            elif "ContainerBlueprint:container_kind" in values:
+                self.containers[entity] = {
+                    "kind": values["ContainerBlueprint:container_kind"][0],
+                    "contents": ["/" + c for c in values.get("ContainerBlueprint:contents") or []],
+                    "active_tab": (values.get("ContainerBlueprint:active_tab") or [None])[0],
+                    "name": (values.get("ContainerBlueprint:display_name") or [None])[0],
+                }
+        root_id = rows.get("/viewport", {}).get("ViewportBlueprint:root_container")
+        if root_id:
+            self.root = f"/container/{uuid.UUID(bytes=bytes(root_id[0]))}"
+
+    def default_tab(self) -> dict | None:
+        """The view or container a Tabs root opens on (None when the root is not tabs)."""
+        root = self.containers.get(self.root or "")
+        if root is None or not root["active_tab"]:
+            return None
+        path = "/" + root["active_tab"]
+        return self.views.get(path) or self.containers.get(path)
+
+
+def rule_matches(rule: str, origin: str, entity: str) -> bool:
+    """Whether one entity-filter rule (`+ $origin/**`, `- /a/b`, `/a/**`) matches `entity`.
+
+    Rerun's filters take an exact path or a path ending in `/**` (the entity and every
+    descendant); nothing else is a wildcard.
+    """
+    expr = rule.strip()
+    if expr[:1] in "+-":
+        expr = expr[1:].strip()
+    origin = "" if origin == "/" else origin.rstrip("/")
+    expr = expr.replace("$origin", origin) or "/"
+    if expr.endswith("/**"):
+        base = expr[: -len("/**")] or "/"
+        return base == "/" or entity == base or entity.startswith(base + "/")
+    return entity == expr

@@ -1,44 +1,66 @@
-"""Rerun plumbing shared by every recording: headless file streams, written atomically.
+"""Rerun plumbing shared by every recording: deterministic chunks, written atomically.
 
-A recording is written by a fresh `RecordingStream` with a file sink only (no viewer, no
-network, no global default stream) to a temporary name in the target's directory, and
-renamed into place once the stream has been flushed and its footer written. The stream's
-native threads are released before the function returns, so writing many recordings in
-one process does not accumulate threads.
+A recording is first collected as chunks (`ChunkLog`), in logging order, with row ids and
+chunk ids that are a function of the recording's id and of that order only: no clock, no
+random numbers. They are then written by a fresh `RecordingStream` with a file sink only
+(no viewer, no network, no global default stream) to a temporary name in the target's
+directory, which is renamed into place once the stream has been flushed and its footer
+written. The stream's native threads are released before the function returns, so writing
+many recordings in one process does not accumulate threads.
+
+What stays non-deterministic is what rerun-sdk 0.41 sets itself, with no API to set it:
+the id of the blueprint store (a random UUID), the ids of the store-info messages
+(creation-time TUIDs), and the footer (the file's index of its chunks), in which the SDK
+writes the two stores in no fixed order. Every chunk, data and layout, with its ids, and
+every byte before the footer apart from those ids, is the same for the same recording
+(tests/viz/test_determinism.py); `rerun rrd compare` finds two such files equal.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import os
 import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import Chunk
 
 from sim.errors import UsageError
+from viz.recordings.palette import ALPHA, TRUTH, interface_color
 
-# Colours [RGB] per interface kind, shared by every view of every recording.
-# Brighter than the figures' palette (viz.figures.paper), which is made for white paper: the
-# viewer's background is dark, where the figures' black oracle would vanish.
-INTERFACE_COLORS: dict[str, tuple[int, int, int]] = {
-    "independence": (230, 75, 60),
-    "empirical": (170, 120, 230),
-    "oracle": (70, 190, 100),
-    "robust": (80, 150, 240),
-    "conformal": (40, 200, 210),
-    "budget": (210, 160, 60),
-}
-_FALLBACK_COLORS = [(240, 120, 200), (150, 150, 150), (200, 200, 90)]
-TRUTH_COLOR = (235, 235, 235)
-# A 2D view draws y down. Logged statically on a parent entity ("world", "errors",
-# "plots"), this flips its subtree so y points up; values stay in world coordinates.
-# (Boxes2D labels ignore the flip in the 0.41 viewer: put labels on points instead.)
+__all__ = [
+    "ALPHA_COLOR",
+    "FLIP_Y",
+    "TRUTH_COLOR",
+    "ChunkLog",
+    "content_id",
+    "entity_name",
+    "flip_y_columns",
+    "interface_color",
+    "step_index",
+    "write_recording",
+]
+
+TRUTH_COLOR = TRUTH
+ALPHA_COLOR = ALPHA
+# A 2D view draws y down. Logged on a parent entity ("world", "errors", "plots"), this
+# flips its subtree so y points up; values stay in world coordinates. (Boxes2D labels
+# ignore the flip in the 0.41 viewer: put labels on points instead.)
 FLIP_Y = rr.Transform3D(scale=[1.0, -1.0, 1.0])
-ALPHA_COLOR = (160, 160, 160)
+
+ROW_ID = "rerun.controls.RowId"
+# The time part of every row id and chunk id: a fixed instant (2026-01-01T00:00:00Z), so
+# that the ids order rows by logging order alone.
+ID_TIME_NS = 1_767_225_600 * 10**9
+_ID_NAMESPACE = uuid.UUID("5b1f7c1e-8d0e-4c1a-9f57-2f0d3c6a9e10")
 
 
 def entity_name(interface: str) -> str:
@@ -46,10 +68,14 @@ def entity_name(interface: str) -> str:
     return interface.replace(":", "_")
 
 
-def interface_color(interface: str, i: int = 0) -> tuple[int, int, int]:
-    """Display colour of an interface (by kind, so budget:0.3 and budget:0.7 share one)."""
-    kind = interface.partition(":")[0]
-    return INTERFACE_COLORS.get(kind, _FALLBACK_COLORS[i % len(_FALLBACK_COLORS)])
+def content_id(kind: str, *parts: object) -> str:
+    """A recording id that is a function of what the recording shows.
+
+    The viewer merges files that share an application id and a recording id, so two
+    different trials must not share one, and the same trial written twice should.
+    """
+    digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
+    return f"{kind}-{digest}"
 
 
 def step_index(steps, t) -> list[rr.TimeColumn]:
@@ -60,19 +86,159 @@ def step_index(steps, t) -> list[rr.TimeColumn]:
     ]
 
 
+def flip_y_columns(steps, t) -> list:
+    """Arguments of `send_columns` for FLIP_Y at every step (for `rerun rrd split`).
+
+    `rerun rrd split` drops static transforms: a subtree flipped only statically comes out
+    upside down. One flip per step survives any split on `step` or `sim_time`.
+    """
+    n = len(steps)
+    return [
+        step_index(steps, t),
+        rr.Transform3D.columns(scale=np.tile([1.0, -1.0, 1.0], (n, 1))),
+    ]
+
+
+class ChunkLog:
+    """The chunks of one store, in logging order, with deterministic row and chunk ids.
+
+    It takes the calls a `RecordingStream` takes for logging (`log`, `send_columns`,
+    `send_property`, `send_recording_name`, `set_time`), so drawing code (and the
+    blueprint's own `_log_to_stream`) can log into it unchanged.
+
+    Args:
+        key: Makes the ids of this store distinct from other stores' (its recording id).
+    """
+
+    def __init__(self, key: str):
+        self.chunks: list[Chunk] = []
+        seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:5], "big")
+        self._next = seed << 24  # 2^24 rows and chunks per store before ids could repeat
+        self._time: dict[str, rr.TimeColumn] = {}
+
+    def set_time(self, timeline: str, *, sequence: int | None = None, duration=None) -> None:
+        """The time of the following non-static `log` calls (one timeline at a time)."""
+        if sequence is not None:
+            self._time[timeline] = rr.TimeColumn(timeline, sequence=[sequence])
+        else:
+            self._time[timeline] = rr.TimeColumn(timeline, duration=[duration])
+
+    def log(self, entity: str, *archetypes, static: bool = False) -> None:
+        """One row of components (archetypes or lists of component batches)."""
+        batches = []
+        for item in archetypes:
+            batches += (
+                item.as_component_batches() if hasattr(item, "as_component_batches") else item
+            )
+        columns = []
+        for b in batches:
+            values = b.as_arrow_array()
+            offsets = pa.array([0, len(values)], type=pa.int32())
+            columns.append((b.component_descriptor(), pa.ListArray.from_arrays(offsets, values)))
+        indexes = [] if static else list(self._time.values())
+        self._add(entity, indexes, columns, 1)
+
+    def send_columns(self, entity: str, indexes, columns) -> None:
+        """Many rows at once, as `RecordingStream.send_columns`."""
+        arrays = [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+        rows = len(indexes[0].times) if indexes else len(arrays[0][1])
+        self._add(entity, indexes, arrays, rows)
+
+    def send_property(self, name: str, values) -> None:
+        """A recording property (shown under the recording's properties in the viewer)."""
+        self.log(f"/__properties/{name}", values, static=True)
+
+    def send_recording_name(self, name: str) -> None:
+        """The name the viewer shows for the recording."""
+        self.log("/__properties", rr.archetypes.RecordingInfo(name=name), static=True)
+
+    def _add(self, entity: str, indexes, columns, n: int) -> None:
+        """One chunk: a record batch in Rerun's chunk layout, with the next ids."""
+        ids = np.empty((n, 2), dtype=">u8")
+        ids[:, 0] = ID_TIME_NS
+        ids[:, 1] = self._next + np.arange(n, dtype=np.uint64)
+        chunk_id = np.array([ID_TIME_NS, self._next + n], dtype=">u8").tobytes().hex().upper()
+        self._next += n + 1
+        fields = [_ROW_ID_FIELD]
+        arrays = [pa.FixedSizeBinaryArray.from_buffers(pa.binary(16), n, [None, pa.py_buffer(ids)])]
+        for column in indexes:
+            times = column.times
+            ordered = n < 2 or bool(np.all(np.diff(times.to_numpy(zero_copy_only=False)) >= 0))
+            fields.append(_index_field(column.timeline, times.type, ordered))
+            arrays.append(times)
+        for descriptor, values in columns:
+            fields.append(_data_field(descriptor, values.type))
+            arrays.append(values)
+        path = entity if entity.startswith("/") else f"/{entity}"
+        schema = pa.schema(
+            fields,
+            metadata={
+                b"sorbet:version": b"0.1.4",
+                b"rerun:id": f"chunk_{chunk_id}".encode(),
+                b"rerun:entity_path": path.encode(),
+            },
+        )
+        # a batch with its row ids and chunk id is taken as is (ids kept)
+        (chunk,) = Chunk.from_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
+        self.chunks.append(chunk)
+
+
+@functools.cache
+def _index_field(timeline: str, kind: pa.DataType, ordered: bool) -> pa.Field:
+    metadata = {
+        b"rerun:kind": b"index",
+        b"rerun:index_name": timeline.encode(),
+        b"rerun:is_sorted": b"true" if ordered else b"false",
+    }
+    return pa.field(timeline, kind, metadata=metadata)
+
+
+def _data_field(descriptor, kind: pa.DataType) -> pa.Field:
+    return _cached_data_field(
+        descriptor.component, descriptor.archetype, descriptor.component_type, kind
+    )
+
+
+@functools.cache
+def _cached_data_field(component: str, archetype, component_type, kind: pa.DataType) -> pa.Field:
+    metadata = {b"rerun:kind": b"data", b"rerun:component": component.encode()}
+    if archetype:
+        metadata[b"rerun:archetype"] = archetype.encode()
+    if component_type:
+        metadata[b"rerun:component_type"] = component_type.encode()
+    return pa.field(component, kind, metadata=metadata)
+
+
+_ROW_ID_FIELD = pa.field(
+    ROW_ID,
+    pa.binary(16),
+    nullable=False,
+    metadata={
+        b"ARROW:extension:name": b"rerun.datatypes.TUID",
+        b"ARROW:extension:metadata": b'{"namespace":"row"}',
+        b"rerun:kind": b"control",
+        b"rerun:is_sorted": b"true",
+    },
+)
+
+
 def write_recording(
     path: Path,
     application_id: str,
-    log: Callable[[rr.RecordingStream], None],
+    log: Callable[[ChunkLog], None],
     blueprint: rrb.Blueprint | None = None,
+    *,
+    recording_id: str | None = None,
 ) -> None:
     """Write one recording to `path` atomically, with no viewer and no network.
 
     Args:
         path: Final .rrd path; missing parent directories are created.
         application_id: Rerun application id (the viewer keeps one layout per id).
-        log: Called with the open stream; logs everything the recording holds.
+        log: Called with a `ChunkLog`; logs everything the recording holds.
         blueprint: Default layout, stored in the file and made active on open.
+        recording_id: Recording id (default: from the application id and the file name);
+            see `content_id`.
 
     On any exception (including KeyboardInterrupt) the temporary file is removed and the
     final path is left as it was: an interrupted write never looks complete.
@@ -81,6 +247,7 @@ def write_recording(
         UsageError: the directory cannot be created or written.
     """
     path = Path(path)
+    recording_id = recording_id or content_id(application_id, path.name)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
@@ -89,7 +256,9 @@ def write_recording(
     os.close(fd)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
-        _write_stream(tmp, application_id, log, blueprint)
+        chunks = ChunkLog(recording_id)
+        log(chunks)  # everything is drawn before a stream exists
+        _write_stream(tmp, application_id, recording_id, chunks.chunks, blueprint)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -97,31 +266,51 @@ def write_recording(
         raise
 
 
-def send_blueprint(stream: rr.RecordingStream, application_id: str, blueprint) -> None:
-    """`stream.send_blueprint(blueprint)` (active and default) without its thread leak.
+def blueprint_chunks(blueprint: rrb.Blueprint, key: str) -> list[Chunk]:
+    """The blueprint's chunks, with view and container ids that depend on `key` only.
 
-    rerun-sdk 0.41 builds the blueprint in a helper stream that it never closes: two native
+    Rerun gives every view and container a random UUID; here the k-th node of the layout
+    tree (depth first) gets the same UUID every time.
+    """
+    blueprint = blueprint.to_blueprint()
+    nodes = []
+    if hasattr(blueprint, "root_container"):
+        _walk(blueprint.root_container, nodes)
+    for k, node in enumerate(nodes):
+        node.id = uuid.uuid5(_ID_NAMESPACE, f"{key}/{k}")
+    log = ChunkLog(f"{key}/blueprint")
+    log.set_time("blueprint", sequence=0)  # as the SDK's own blueprint stream
+    blueprint._log_to_stream(log)
+    return log.chunks
+
+
+def _walk(node, out: list) -> None:
+    out.append(node)
+    for sub in getattr(node, "contents", None) or ():
+        if hasattr(sub, "blueprint_path"):
+            _walk(sub, out)
+
+
+def send_blueprint(stream: rr.RecordingStream, application_id: str, chunks: list[Chunk]) -> None:
+    """Send blueprint chunks to `stream` (active and default), without a thread leak.
+
+    rerun-sdk 0.41 builds a blueprint in a helper stream that it never closes: two native
     threads (and about a megabyte) stay behind for every blueprint sent, even after
     `flush_and_cleanup_orphaned_recordings`. This is the SDK's own
     `create_in_memory_blueprint`, with the helper stream disconnected once it is sent.
     """
     bindings = rr.bindings
+    native = bindings.new_blueprint(
+        application_id=application_id,
+        make_default=False,
+        make_thread_default=False,
+        default_enabled=True,
+    )
+    helper = rr.RecordingStream._from_native(native)
     try:
-        native = bindings.new_blueprint(
-            application_id=application_id,
-            make_default=False,
-            make_thread_default=False,
-            default_enabled=True,
-        )
-        helper = rr.RecordingStream._from_native(native)
-        log_to_stream = blueprint.to_blueprint()._log_to_stream
-    except AttributeError:  # a different SDK layout: accept the leak rather than fail
-        stream.send_blueprint(blueprint, make_active=True, make_default=True)
-        return
-    try:
-        helper.set_time("blueprint", sequence=0)
-        log_to_stream(helper)
+        # the sink first: chunks buffered before a sink exists come out in no fixed order
         memory = helper.memory_recording()
+        helper.send_chunks(chunks)
         bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
         del memory
     finally:
@@ -135,17 +324,18 @@ def _umask() -> int:
     return mask
 
 
-def _write_stream(tmp: str, application_id: str, log, blueprint) -> None:
-    stream = rr.RecordingStream(application_id)
+def _write_stream(tmp: str, application_id: str, recording_id: str, chunks, blueprint) -> None:
+    layout = None if blueprint is None else blueprint_chunks(blueprint, recording_id)
+    # send_properties=False: no start time (a wall-clock value) in the file
+    stream = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     try:
         stream.save(tmp)
-        # send_columns adds no wall-clock timeline; keep the few log() calls alike.
-        stream.set_log_time_enabled(False)
         with stream:  # on exit: flush, then finalise the file sink (writes the footer)
-            log(stream)
-            if blueprint is not None:
-                # active as well as default: each file's layout matches its own entities
-                send_blueprint(stream, application_id, blueprint)
+            if layout is not None:
+                # before the data, which passes through the batcher: a fixed order in the
+                # file; active as well as default: each file's layout matches its entities
+                send_blueprint(stream, application_id, layout)
+            stream.send_chunks(chunks)
     finally:
         del stream
         # frees the native threads of streams no longer referenced (2 per stream)

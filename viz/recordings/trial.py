@@ -1,82 +1,99 @@
 """Rerun recordings of single trials: the matched world under every interface, step by step.
 
-Entities (SPEC section 8; <i> is the interface name with ':' written as '_'):
+Entities (SPEC section 8 first; <i> is the interface name with ':' written as '_'):
 
-    world/zone                  conflict zone at the crossing (static)
-    world/lanes                 the two lanes and the goal (static)
-    world/obstacle              true obstacle box, per step
+    world/zone                  conflict zone at the crossing (static; world/zone/fill: its fill)
+    world/obstacle              true obstacle box, per step (hover: y, v)
     world/obstacle/estimate     published position y_hat and velocity v_hat (arrow: 1 s)
-    world/<i>/robot             the robot driven by interface <i>
-    world/<i>/prediction        predicted obstacle position at the crossing: mean (point)
-                                and central 95% interval (band) under <i>'s law
-    world/<i>/collision         where the boxes first overlapped (from that step on)
-    risk/<i>                    conflict risk q (Scalars)
+    world/<i>/robot             the robot driven by interface <i> (hover: x, decision, risk,
+                                tau, predicted mean and std)
+    world/<i>/prediction        predicted obstacle position at the crossing: mean (point) and
+                                central 95% interval (box), drawn beside the obstacle's lane at
+                                x = 0.55 + 0.24 k m (hover: mean, std, interval, risk, tau);
+                                cleared once the run has ended
+    risk/<i>                    conflict risk q (Scalars); risk/<i>/collision marks the step
+                                whose move collided
     risk/alpha                  the threshold alpha (Scalars)
     decision/<i>                go (1) / stop (0): Scalars and TextLog per step, and
                                 StateChange lanes (one more row: arrived / timed out)
-    outcome/<i>                 the trial's outcome under <i> (TextLog, at the end: the
-                                step after the longest run's last one)
     errors/true_covariance      95% ellipse of the true joint law of (e_p, e_v) (static)
     errors/<i>/covariance       95% ellipse of the joint law <i> assumes at this step's tau
     errors/sample               this step's error sample (e_p, e_v)
-    errors/history              every sample up to this step
 
-Every per-step entity has one row per step on the `step` (sequence) and `sim_time`
-(duration) timelines; positions are those at the start of the step, as in the step table
-of `composim trial`. The `world` and `errors` subtrees are flipped so that y points up.
-The viz package only reads the runs; every number comes from the step records.
+and beside them: world/lanes (lanes, goal), world/grid (1 m grid, ticks), world/legend,
+world/conflict_range (|y| <= r beside the bands), world/<i>/collision (a cross where the
+boxes first overlapped, from that step on), outcome/<i> (TextLog at the end), errors/axes,
+errors/grid, errors/legend, errors/history (every sample so far), decisions/... (the
+decision chart, viz.recordings.trial_decisions) and key (the description panel).
+
+Rows are per step on the `step` (sequence) and `sim_time` (duration) timelines, positions at
+the start of the step, as in the step table of `composim trial`; one more row, at step n
+(the number of steps the run took), holds where the run ended (the robot on the goal line
+after an arrival). The flips that make y point up are logged at every step: `rerun rrd
+split` drops static transforms. The viz package only reads the runs; every number comes
+from the step records.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from sim.experiments.closedloop import outcome_dict
-from viz.recordings.rerun_io import (
-    ALPHA_COLOR,
-    FLIP_Y,
-    TRUTH_COLOR,
-    entity_name,
+from viz.recordings import marks
+from viz.recordings.palette import (
+    ALPHA,
+    COLLISION,
+    ESTIMATE,
+    LANE,
+    STATE_COLORS,
+    STATES,
+    TEXT,
+    TRUTH,
+    ZONE,
+    ZONE_EDGE,
     interface_color,
+    rgba32,
+)
+from viz.recordings.rerun_io import (
+    content_id,
+    entity_name,
+    flip_y_columns,
     step_index,
     write_recording,
 )
+from viz.recordings.trial_decisions import log_decisions, run_states
+from viz.recordings.trial_layout import key_markdown, key_plots_markdown, trial_blueprint
+from viz.recordings.trial_scene import (
+    BAND_HALF_WIDTH,
+    ELLIPSE_SCALE,
+    INTERVAL_LEVEL,
+    RISK_ZOOM,
+    TrialScene,
+)
 
 APPLICATION_ID = "composim_trial"
-INTERVAL_LEVEL = 0.95  # central interval of the prediction drawn at the crossing
-ELLIPSE_SCALE = float(np.sqrt(-2.0 * np.log(1.0 - INTERVAL_LEVEL)))  # 95% region, 2 dof
 ELLIPSE_POINTS = 64
-BAND_HALF_WIDTH = 0.45  # drawn half-width (along x) of the prediction band [m]
 MAX_DRAWN_HALF_WIDTH = 100.0  # an infinite conformal interval is drawn this wide [m]
-ZONE_COLOR = (255, 190, 40, 70)
-OBSTACLE_COLOR = (235, 235, 235)
-ESTIMATE_COLOR = (255, 230, 90)
-STATES = ("go", "stop", "arrived", "timed out")
-STATE_COLORS = np.array([0x4CAF50FF, 0xEF5350FF, 0x9E9E9EFF, 0xFFA726FF], dtype=np.uint32)  # RGBA
 
 
 def ellipse_strip(cov: np.ndarray, scale: float = ELLIPSE_SCALE, n: int = ELLIPSE_POINTS):
     """Closed polyline (n + 1, 2) of {x : x' cov^-1 x = scale^2} (a segment if singular)."""
-    vals, vecs = np.linalg.eigh(np.asarray(cov, dtype=float))
-    angle = np.linspace(0.0, 2.0 * np.pi, n + 1)
-    circle = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    return scale * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+    return marks.ellipse_strip(cov, scale, n)
 
 
-def _field(run, name: str, dtype=float) -> np.ndarray:
-    return np.array([getattr(s, name) for s in run.steps], dtype=dtype)
+def replay_outcomes(replay) -> dict[str, dict]:
+    """Each interface's outcome, as `composim trial --format json` writes it."""
+    dt = replay.scenario.dt
+    return {name: outcome_dict(run.outcome, 0, dt) for name, run in replay.runs.items()}
 
 
-def _outcome(run, dt: float) -> dict:
-    return outcome_dict(run.outcome, 0, dt)  # as `composim trial --format json` writes it
-
-
-def _outcome_text(outcome: dict) -> str:
+def outcome_text(outcome: dict) -> str:
+    """One line: collision (or not), stop steps, and how the run ended."""
     if outcome["collided"]:
         head = f"COLLIDED at step {outcome['first_collision_step']}"
     elif outcome["swept_collided"]:
@@ -90,11 +107,6 @@ def _outcome_text(outcome: dict) -> str:
     )
 
 
-def _outcome_title(run, dt: float) -> str:
-    o = _outcome(run, dt)
-    return "collided" if o["collided"] else "no collision"
-
-
 def record_trial(path: Path, replay) -> None:
     """Write one trial, under every interface of the replay, as a Rerun recording.
 
@@ -102,25 +114,66 @@ def record_trial(path: Path, replay) -> None:
         path: Target .rrd file (written atomically; parent directories are created).
         replay: A `sim.experiments.trial.TrialReplay`.
     """
-    names = list(replay.runs)
+    scene = TrialScene.of(replay)
+    outcomes = replay_outcomes(replay)
     write_recording(
         Path(path),
         APPLICATION_ID,
-        lambda stream: _log_trial(stream, replay),
-        trial_blueprint(names, replay),
+        lambda log: _log_trial(log, replay, scene, outcomes),
+        trial_blueprint(replay, scene, outcomes),
+        recording_id=content_id("trial", asdict(replay.config), list(replay.runs)),
     )
 
 
-def _log_trial(stream: rr.RecordingStream, replay) -> None:
-    scenario, law = replay.scenario, replay.law
-    dt, w = scenario.dt, scenario.collision_half_width
+def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
     names = list(replay.runs)
-    outcomes = {name: _outcome(run, dt) for name, run in replay.runs.items()}
-    stream.send_recording_name(
+    dt = replay.scenario.dt
+    _log_properties(log, replay, names, outcomes)
+    # The obstacle, its estimate and the error samples are the same under every interface
+    # (matched worlds): take them from the longest run.
+    longest = max(replay.runs.values(), key=lambda run: len(run.steps))
+    n = len(longest.steps)
+    steps, t = run_index(longest, dt, end=True)
+    for parent in ("world", "errors", "decisions"):
+        log.send_columns(parent, *flip_y_columns(steps, t))
+    _log_world_static(log, replay, scene, names, step_index(steps, t))
+    _log_errors_static(log, replay, scene, names)
+    _log_series_styles(log, replay, names)
+    _log_obstacle(log, replay, longest)
+    index = step_index(steps[:n], t[:n])
+    log.send_columns(
+        "risk/alpha", indexes=index, columns=rr.Scalars.columns(scalars=np.full(n, replay.alpha))
+    )
+    e = np.column_stack([longest.column("e_p"), longest.column("e_v")])
+    log.send_columns("errors/sample", indexes=index, columns=rr.Points2D.columns(positions=e))
+    history = np.concatenate([e[: k + 1] for k in range(n)])
+    log.send_columns(
+        "errors/history",
+        indexes=index,
+        columns=rr.Points2D.columns(positions=history).partition(np.arange(1, n + 1)),
+    )
+    for i, (name, run) in enumerate(replay.runs.items()):
+        _log_interface(log, replay, name, run, outcomes[name], n, scene, i)
+    log_decisions(log, replay, scene, outcomes)
+    for entity, text in (("key", key_markdown(replay)), ("key_plots", key_plots_markdown(replay))):
+        log.log(entity, rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+
+def run_index(run, dt: float, *, end: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, sim_time [s]) of a run's rows; with `end`, one more row at step n."""
+    steps = run.column("step", np.int64)
+    if end:
+        steps = np.append(steps, len(steps))
+    return steps, np.round(steps * dt, 9)
+
+
+def _log_properties(log, replay, names, outcomes) -> None:
+    law = replay.law
+    log.send_recording_name(
         f"composim trial {replay.index} (rho {law.rho:+g}, alpha {replay.alpha:g}, "
         f"seed {replay.seed})"
     )
-    stream.send_property(
+    log.send_property(
         "trial",
         rr.AnyValues(
             seed=int(replay.seed),
@@ -134,217 +187,287 @@ def _log_trial(stream: rr.RecordingStream, replay) -> None:
             error_law=str(law.description),
             obstacle_y0=float(replay.obstacle_y0),
             obstacle_speed=float(replay.obstacle_speed),
-            dt=float(dt),
+            dt=float(replay.scenario.dt),
         ),
     )
-    stream.send_property(
+    log.send_property(
         "outcome",
         rr.AnyValues(**{entity_name(n): json.dumps(o) for n, o in outcomes.items()}),
     )
 
-    # The obstacle, its estimate and the error samples are the same under every interface
-    # (matched worlds): take them from the longest run.
-    longest = max(replay.runs.values(), key=lambda run: len(run.steps))
-    steps, t = _field(longest, "step", np.int64), _field(longest, "t")
-    index = step_index(steps, t)
-    n = len(steps)
-    y, y_hat, v_hat = (_field(longest, k) for k in ("obstacle_y", "y_hat", "v_hat"))
-    e = np.column_stack([_field(longest, "e_p"), _field(longest, "e_v")])
 
-    _log_static(stream, replay, names)
-    zeros = np.zeros(n)
-    obstacle = np.column_stack([zeros, y])
-    stream.send_columns(
-        "world/obstacle",
-        indexes=index,
-        columns=[
-            *rr.Boxes2D.columns(centers=obstacle, half_sizes=np.full((n, 2), 0.5 * w)),
-            *rr.Points2D.columns(positions=obstacle),  # carries the label (see _log_static)
-        ],
-    )
-    estimate = np.column_stack([zeros, y_hat])
-    stream.send_columns(
-        "world/obstacle/estimate",
-        indexes=index,
-        columns=[
-            *rr.Points2D.columns(positions=estimate),
-            *rr.Arrows2D.columns(origins=estimate, vectors=np.column_stack([zeros, v_hat])),
-        ],
-    )
-    stream.send_columns(
-        "risk/alpha", indexes=index, columns=rr.Scalars.columns(scalars=np.full(n, replay.alpha))
-    )
-    stream.send_columns("errors/sample", indexes=index, columns=rr.Points2D.columns(positions=e))
-    history = np.concatenate([e[: k + 1] for k in range(n)])
-    stream.send_columns(
-        "errors/history",
-        indexes=index,
-        columns=rr.Points2D.columns(positions=history).partition(np.arange(1, n + 1)),
-    )
-    # every outcome at the end of the recording (after the longest run's last move)
-    for name, run in replay.runs.items():
-        _log_interface(stream, replay, name, run, outcomes[name], n)
+# ----------------------------------------------------------------------------- world
 
 
-def _log_static(stream: rr.RecordingStream, replay, names: list[str]) -> None:
-    scenario, law = replay.scenario, replay.law
-    w, r = scenario.collision_half_width, replay.radius
-    stream.log("world", FLIP_Y, static=True)  # y up in both planes
-    stream.log("errors", FLIP_Y, static=True)
-    stream.log(
+def robot_slot(replay, i: int) -> tuple[float, float, float]:
+    """(dx, dy, radius) [m] of interface i's dot inside its robot's box.
+
+    Every robot's box has the true size (boxes of that size overlap exactly when the trial
+    counts a collision), so robots at the same place share one outline; each carries a
+    dot of its colour in a slot of its own, so all of them still show.
+    """
+    n = max(len(replay.runs), 1)
+    half = 0.5 * replay.scenario.collision_half_width
+    cols = n if n <= 2 else -(-n // 2)
+    rows = 1 if n <= 2 else 2
+    pitch = 2.0 * half / max(cols, rows)
+    col, row = i % cols, i // cols
+    dx = (col - 0.5 * (cols - 1)) * pitch
+    dy = (0.5 * (rows - 1) - row) * pitch
+    return dx, dy, 0.36 * pitch
+
+
+def _log_world_static(log, replay, scene: TrialScene, names, index) -> None:
+    scenario, r = replay.scenario, replay.radius
+    w = scenario.collision_half_width
+    log.log(
         "world/zone",
         rr.Boxes2D(
             centers=[[0.0, 0.0]],
             half_sizes=[[w, r]],
-            colors=[ZONE_COLOR],
-            labels=["conflict zone"],
+            colors=[ZONE_EDGE],
+            radii=0.01,
             draw_order=1.0,
         ),
         static=True,
     )
-    top = _world_top(replay)
-    stream.log(
+    marks.log_cells(log, "world/zone/fill", [ZONE], (-w, w), (-r, r), draw_order=-5.0, index=index)
+    x0, x1 = scene.band_x[0] - 0.16, scene.band_x[-1] + 0.16
+    marks.log_cells(
+        log, "world/conflict_range", [ZONE], (x0, x1), (-r, r), draw_order=-5.0, index=index
+    )
+    ppu = scene.world_ppu
+    zone_text = "conflict zone"
+    marks.log_text(
+        log, "world/zone/label", [marks.right_of(x1, r + 0.12, zone_text, ppu)], [zone_text]
+    )
+    _log_lanes(log, replay, scene)
+    _log_world_grid(log, scene)
+    entries = [(name, interface_color(name, i)) for i, name in enumerate(names)]
+    entries += [("obstacle (truth)", TRUTH), ("its estimate", ESTIMATE)]
+    widest = max(marks.text_width(text, ppu) for text, _ in entries)
+    x_legend = scene.world_x[0] + 0.6 + 0.5 * widest
+    marks.log_legend(log, "world/legend", entries, x_legend, scene.world_y[1] - 0.15, ppu)
+    _log_world_styles(log, replay, names)
+
+
+def _log_lanes(log, replay, scene: TrialScene) -> None:
+    scenario = replay.scenario
+    log.log(
         "world/lanes",
         rr.LineStrips2D(
             [
                 [[scenario.robot_start_x, 0.0], [scenario.goal_x, 0.0]],
-                [[0.0, scenario.obstacle_y_min], [0.0, top]],
-                [[scenario.goal_x, -0.4], [scenario.goal_x, 0.4]],
+                [[0.0, scene.world_y[0] + 0.6], [0.0, scene.world_y[1]]],
+                [[scenario.goal_x, -0.35], [scenario.goal_x, 0.35]],
             ],
-            radii=[0.01, 0.01, 0.03],
-            colors=[(90, 90, 90), (90, 90, 90), (200, 200, 200)],
+            radii=[0.01, 0.01, 0.025],
+            colors=[LANE, LANE, TEXT],
             draw_order=0.0,
         ),
         static=True,
     )
-    # Labels go on points: the viewer places Boxes2D labels without the y flip.
-    stream.log(
+    marks.log_text(
+        log,
+        "world/lanes/labels",
+        [marks.centred_on(scenario.robot_start_x, 0.36, scene.world_ppu), [scenario.goal_x, -0.4]],
+        ["start", "goal"],
+    )
+
+
+def _log_world_grid(log, scene: TrialScene) -> None:
+    (x0, x1), (y0, y1) = scene.world_x, scene.world_y
+    xs = np.arange(np.ceil(x0), np.floor(x1) + 1)
+    ys = np.arange(np.ceil(y0 + 0.7), np.floor(y1 - 0.2) + 1)
+    marks.log_grid(log, "world/grid", xs, ys, (x0, x1), (y0, y1), radius=0.006)
+    ppu = scene.world_ppu
+    marks.log_axis_labels(
+        log,
+        "world/grid/labels",
+        xs=xs,
+        ys=ys,
+        x_at=x0 + 0.4,
+        y_at=y0 + 0.3,
+        ppu=ppu,
+        x_name="x [m]",
+        x_name_at=(x1 - 0.3, y0 + 0.55),
+        y_name="y [m]",
+        y_name_at=(x0 + 0.3, y1 - 0.3 - marks.legend_height(0, ppu)),
+    )
+
+
+def _log_world_styles(log, replay, names) -> None:
+    log.log(
         "world/obstacle",
-        rr.Boxes2D.from_fields(colors=[OBSTACLE_COLOR], radii=0.02, draw_order=4.0),
-        rr.Points2D.from_fields(
-            colors=[OBSTACLE_COLOR], labels=["obstacle"], radii=0.03, draw_order=4.5
-        ),
+        rr.Boxes2D.from_fields(colors=[TRUTH], radii=0.02, draw_order=4.0),
         static=True,
     )
-    stream.log(
+    log.log(
         "world/obstacle/estimate",
-        rr.Points2D.from_fields(colors=[ESTIMATE_COLOR], radii=0.07, draw_order=5.0),
-        rr.Arrows2D.from_fields(colors=[ESTIMATE_COLOR], radii=0.025, draw_order=5.0),
-        static=True,
-    )
-    stream.log(
-        "errors/true_covariance",
-        rr.LineStrips2D(
-            [ellipse_strip(law.covariance)],
-            radii=0.016,
-            colors=[TRUTH_COLOR],
-            labels=[f"true law (rho {law.rho:+g})"],
-            draw_order=3.0,
-        ),
-        static=True,
-    )
-    sp, sv = 3.6 * law.sigma_p, 3.6 * law.sigma_v
-    stream.log(
-        "errors/axes",
-        rr.LineStrips2D(
-            [[[-sp, 0.0], [sp, 0.0]], [[0.0, -sv], [0.0, sv]]],
-            radii=0.003,
-            colors=[(110, 110, 110)],
-            labels=["e_p [m]", "e_v [m/s]"],
-            draw_order=0.0,
-        ),
-        static=True,
-    )
-    stream.log(
-        "errors/sample",
-        rr.Points2D.from_fields(
-            colors=[TRUTH_COLOR], radii=0.03, labels=["this step"], draw_order=6.0
-        ),
-        static=True,
-    )
-    stream.log(
-        "errors/history",
-        rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=0.012, draw_order=5.0),
-        static=True,
-    )
-    stream.log(
-        "risk/alpha",
-        rr.SeriesLines(colors=[ALPHA_COLOR], names=[f"alpha = {replay.alpha:g}"], widths=1.5),
+        rr.Points2D.from_fields(colors=[ESTIMATE], radii=0.06, draw_order=5.0),
+        rr.Arrows2D.from_fields(colors=[ESTIMATE], radii=0.02, draw_order=5.0),
         static=True,
     )
     for i, name in enumerate(names):
         e, color = entity_name(name), interface_color(name, i)
-        stream.log(
+        log.log(
             f"world/{e}/robot",
-            rr.Boxes2D.from_fields(colors=[color], radii=0.025, draw_order=6.0),
-            rr.Points2D.from_fields(colors=[color], labels=["robot"], radii=0.03, draw_order=6.5),
+            rr.Boxes2D.from_fields(colors=[color], radii=0.012, draw_order=6.0 + 0.1 * i),
+            rr.Points2D.from_fields(
+                colors=[color], radii=robot_slot(replay, i)[2], draw_order=6.5 + 0.1 * i
+            ),
             static=True,
         )
-        stream.log(
+        log.log(
             f"world/{e}/prediction",
-            rr.Boxes2D.from_fields(colors=[(*color, 60)], draw_order=2.0),
-            rr.Points2D.from_fields(colors=[color], radii=0.06, draw_order=3.0),
-            static=True,
-        )
-        stream.log(
-            f"risk/{e}", rr.SeriesLines(colors=[color], names=[name], widths=2.0), static=True
-        )
-        stream.log(
-            f"decision/{e}",
-            rr.SeriesLines(colors=[color], names=[f"{name} go"], widths=1.5),
-            rr.StateConfiguration(values=list(STATES), colors=STATE_COLORS),
-            static=True,
-        )
-        stream.log(
-            f"errors/{e}/covariance",
-            rr.LineStrips2D.from_fields(colors=[color], radii=0.006, labels=[name], draw_order=4.0),
+            rr.Boxes2D.from_fields(colors=[color], radii=0.012, draw_order=2.0),
+            rr.Points2D.from_fields(colors=[color], radii=0.05, draw_order=3.0),
             static=True,
         )
 
 
-def _log_interface(
-    stream: rr.RecordingStream, replay, name: str, run, outcome: dict, end_step: int
-) -> None:
-    """The per-step entities of one interface's run; its outcome at `end_step`."""
-    e = entity_name(name)
-    interface = replay.interfaces[name]
-    w = replay.scenario.collision_half_width
-    steps, t = _field(run, "step", np.int64), _field(run, "t")
-    index = step_index(steps, t)
-    n = len(steps)
-    x, tau = _field(run, "robot_x"), _field(run, "tau")
-    risk, go = _field(run, "risk"), _field(run, "go", bool)
-    mean = _field(run, "pred_mean")
-    zeros = np.zeros(n)
-
-    robot = np.column_stack([x, zeros])
-    stream.send_columns(
-        f"world/{e}/robot",
-        indexes=index,
+def _log_obstacle(log, replay, longest) -> None:
+    dt, w = replay.scenario.dt, replay.scenario.collision_half_width
+    steps, t = run_index(longest, dt, end=True)
+    n = len(longest.steps)
+    y = np.append(longest.column("obstacle_y"), longest.steps[-1].obstacle_y_after)
+    zeros = np.zeros(n + 1)
+    log.send_columns(
+        "world/obstacle",
+        indexes=step_index(steps, t),
         columns=[
-            *rr.Boxes2D.columns(centers=robot, half_sizes=np.full((n, 2), 0.5 * w)),
-            *rr.Points2D.columns(positions=robot),
+            *rr.Boxes2D.columns(
+                centers=np.column_stack([zeros, y]), half_sizes=np.full((n + 1, 2), 0.5 * w)
+            ),
+            *rr.AnyValues.columns(y_m=y, v_mps=np.full(n + 1, replay.obstacle_speed)),
         ],
     )
-    prediction = interface.predict(_field(run, "y_hat"), _field(run, "v_hat"), tau)
-    lo, hi = prediction.central_interval(INTERVAL_LEVEL)  # its own law's (conformal too)
-    half = np.minimum(0.5 * (np.asarray(hi) - np.asarray(lo)), MAX_DRAWN_HALF_WIDTH)
-    half = np.where(np.isfinite(half), half, MAX_DRAWN_HALF_WIDTH)
-    centre = np.column_stack([zeros, mean])
-    stream.send_columns(
-        f"world/{e}/prediction",
-        indexes=index,
+    y_hat, v_hat = longest.column("y_hat"), longest.column("v_hat")
+    estimate = np.column_stack([zeros[:n], y_hat])
+    log.send_columns(
+        "world/obstacle/estimate",
+        indexes=step_index(steps[:n], t[:n]),
         columns=[
-            *rr.Points2D.columns(positions=centre),
-            *rr.Boxes2D.columns(
-                centers=centre,
-                half_sizes=np.column_stack([np.full(n, BAND_HALF_WIDTH), half]),
+            *rr.Points2D.columns(positions=estimate),
+            *rr.Arrows2D.columns(origins=estimate, vectors=np.column_stack([zeros[:n], v_hat])),
+            *rr.AnyValues.columns(
+                y_hat_m=y_hat,
+                v_hat_mps=v_hat,
+                e_p_m=longest.column("e_p"),
+                e_v_mps=longest.column("e_v"),
             ),
         ],
     )
-    stream.send_columns(f"risk/{e}", indexes=index, columns=rr.Scalars.columns(scalars=risk))
 
-    # decisions: a series (1 go, 0 stop), a text line per step, and go/stop lanes
+
+# ----------------------------------------------------------------------------- per interface
+
+
+def _log_interface(log, replay, name, run, outcome, end_step, scene, i) -> None:
+    """The per-step entities of one interface's run; its outcome at `end_step`."""
+    e = entity_name(name)
+    dt = replay.scenario.dt
+    steps, t = run_index(run, dt, end=True)
+    n = len(run.steps)
+    index = step_index(steps[:n], t[:n])
+    _log_robot(log, replay, e, run, outcome, i)
+    _log_prediction(log, replay, e, name, run, scene.band_x[i])
+    log.send_columns(
+        f"risk/{e}", indexes=index, columns=rr.Scalars.columns(scalars=run.column("risk"))
+    )
+    _log_decision_log(log, replay, e, name, run, outcome)
+    log.send_columns(
+        f"outcome/{e}",
+        indexes=step_index([end_step], [np.round(end_step * dt, 9)]),
+        columns=rr.TextLog.columns(
+            text=[f"{name}: {outcome_text(outcome)}"],
+            level=["ERROR" if outcome["collided"] else "INFO"],
+        ),
+    )
+    _log_assumed_ellipses(log, replay, e, name, run, index)
+    _log_collision(log, replay, e, name, run, outcome, scene.world_ppu)
+
+
+def _log_robot(log, replay, e: str, run, outcome: dict, i: int) -> None:
+    """Per step: the robot's box, its dot, and the step's numbers; then where it ended."""
+    steps, t = run_index(run, replay.scenario.dt, end=True)
+    n = len(run.steps)
+    x = np.append(run.column("robot_x"), run.steps[-1].robot_x_after)
+    centres = np.column_stack([x, np.zeros(n + 1)])
+    half = 0.5 * replay.scenario.collision_half_width
+    dx, dy, _ = robot_slot(replay, i)
+    for rows, values in (
+        (
+            slice(0, n),
+            {
+                "decision": [_decision_word(s, replay) for s in run.steps],
+                "risk": run.column("risk"),
+                "tau_s": run.column("tau"),
+                "pred_mean_m": run.column("pred_mean"),
+                "pred_std_m": run.column("pred_std"),
+            },
+        ),
+        # the end row: no decision is taken there (the hover keeps the last step's numbers)
+        (slice(n, n + 1), {"decision": ["timed out" if outcome["timed_out"] else "arrived"]}),
+    ):
+        log.send_columns(
+            f"world/{e}/robot",
+            indexes=step_index(steps[rows], t[rows]),
+            columns=[
+                *rr.Boxes2D.columns(
+                    centers=centres[rows], half_sizes=np.full((len(x[rows]), 2), half)
+                ),
+                *rr.Points2D.columns(positions=centres[rows] + np.array([dx, dy])),
+                *rr.AnyValues.columns(x_m=x[rows], **values),
+            ],
+        )
+
+
+def _decision_word(step, replay) -> str:
+    if step.go and step.robot_x > replay.scenario.commit_x:
+        return "go (committed)"
+    return "go" if step.go else "stop"
+
+
+def _log_prediction(log, replay, e: str, name: str, run, band_x: float) -> None:
+    dt = replay.scenario.dt
+    steps, t = run_index(run, dt)
+    n = len(steps)
+    interface = replay.interfaces[name]
+    tau, mean = run.column("tau"), run.column("pred_mean")
+    prediction = interface.predict(run.column("y_hat"), run.column("v_hat"), tau)
+    lo, hi = (np.asarray(v, dtype=float) for v in prediction.central_interval(INTERVAL_LEVEL))
+    half = np.minimum(0.5 * (hi - lo), MAX_DRAWN_HALF_WIDTH)  # its own law's (conformal too)
+    half = np.where(np.isfinite(half), half, MAX_DRAWN_HALF_WIDTH)
+    centre = np.column_stack([np.full(n, band_x), mean])
+    log.send_columns(
+        f"world/{e}/prediction",
+        indexes=step_index(steps, t),
+        columns=[
+            *rr.Points2D.columns(positions=centre),
+            *rr.Boxes2D.columns(
+                centers=centre, half_sizes=np.column_stack([np.full(n, BAND_HALF_WIDTH), half])
+            ),
+            *rr.AnyValues.columns(
+                mean_m=mean,
+                std_m=run.column("pred_std"),
+                interval_lo_m=lo,
+                interval_hi_m=hi,
+                risk=run.column("risk"),
+                tau_s=tau,
+            ),
+        ],
+    )
+    # the run is over: its prediction goes (the obstacle moves on)
+    log.send_columns(
+        f"world/{e}/prediction",
+        indexes=step_index([n], [np.round(n * dt, 9)]),
+        columns=rr.Clear.columns(is_recursive=[False]),
+    )
+
+
+def _log_decision_log(log, replay, e: str, name: str, run, outcome: dict) -> None:
+    """decision/<i>: a series (1 go, 0 stop), a text line per step, and go/stop lanes."""
     commit_x = replay.scenario.commit_x
     text, level = [], []
     for s in run.steps:
@@ -358,141 +481,158 @@ def _log_interface(
         if s.collided:
             text[-1] += f"; COLLISION after the move (x {s.robot_x_after:+.2f} m)"
             level[-1] = "ERROR"
-    stream.send_columns(
+    steps, t = run_index(run, replay.scenario.dt)
+    log.send_columns(
         f"decision/{e}",
-        indexes=index,
+        indexes=step_index(steps, t),
         columns=[
-            *rr.Scalars.columns(scalars=go.astype(np.float64)),
+            *rr.Scalars.columns(scalars=run.column("go", bool).astype(np.float64)),
             *rr.TextLog.columns(text=text, level=level),
         ],
     )
-    final = "timed out" if outcome["timed_out"] else "arrived"
-    states = [("go" if g else "stop") for g in go] + [final]
-    stream.send_columns(
+    steps, t = run_index(run, replay.scenario.dt, end=True)
+    log.send_columns(
         f"decision/{e}",
-        indexes=step_index(np.append(steps, n), np.append(t, np.round(n * replay.scenario.dt, 9))),
-        columns=rr.StateChange.columns(state=states),
+        indexes=step_index(steps, t),
+        columns=rr.StateChange.columns(state=run_states(run, outcome)),
     )
-    stream.send_columns(
-        f"outcome/{e}",
-        indexes=step_index([end_step], [np.round(end_step * replay.scenario.dt, 9)]),
-        columns=rr.TextLog.columns(
-            text=[f"{name}: {_outcome_text(outcome)}"],
-            level=["ERROR" if outcome["collided"] else "INFO"],
-        ),
-    )
+
+
+def _log_assumed_ellipses(log, replay, e: str, name: str, run, index) -> None:
+    interface = replay.interfaces[name]
     cache: dict[bytes, np.ndarray] = {}  # most interfaces assume one law at every tau
     strips = []
-    for h in tau:
+    for h in run.column("tau"):
         c = interface.assumed_covariance(float(h))
         key = c.tobytes()
         if key not in cache:
             cache[key] = ellipse_strip(c)
         strips.append(cache[key])
-    stream.send_columns(
-        f"errors/{e}/covariance", indexes=index, columns=rr.LineStrips2D.columns(strips=strips)
+    log.send_columns(  # one (n, k, 2) array: the SDK converts it without a Python loop
+        f"errors/{e}/covariance",
+        indexes=index,
+        columns=rr.LineStrips2D.columns(strips=np.stack(strips)),
     )
+
+
+def _log_collision(log, replay, e: str, name: str, run, outcome: dict, ppu: float) -> None:
+    """A cross where the boxes first overlapped, and a label below the robots' lane."""
     first = outcome["first_collision_step"]
-    if outcome["collided"] and 0 <= first < n:
-        s = run.steps[first]
-        stream.send_columns(
-            f"world/{e}/collision",
-            indexes=step_index([first], [t[first]]),
-            columns=rr.Points2D.columns(
-                positions=[[s.robot_x_after, 0.0]],
-                labels=[f"collision, step {first}"],
-                colors=[(255, 60, 60)],
-                radii=[0.12],
-                draw_order=[7.0],
-            ),
-        )
-
-
-# ----------------------------------------------------------------------------- blueprint
-
-
-def _world_top(replay) -> float:
-    """Highest world y worth showing: just above the obstacle's last position [m]."""
-    last = [run.steps[-1].obstacle_y_after for run in replay.runs.values() if run.steps]
-    return max([replay.scenario.obstacle_y_max, *last]) + 0.5
-
-
-def trial_blueprint(names: list[str], replay) -> rrb.Blueprint:
-    """Worlds side by side (one per interface), the error plane, the risk, the decisions."""
-    scenario = replay.scenario
-    longest = max(len(run.steps) for run in replay.runs.values())
-    # world y in [y_min, y_max]: VisualBounds2D is in the view's frame, where y points down
-    y_min, y_max = scenario.obstacle_y_min - 0.5, min(_world_top(replay), 12.0)
-    x_pad = 0.5
-    bounds = rrb.VisualBounds2D(
-        x_range=[scenario.robot_start_x - x_pad, scenario.goal_x + x_pad],
-        y_range=[-y_max, -y_min],
+    if not outcome["collided"] or not 0 <= first < len(run.steps):
+        return
+    dt = replay.scenario.dt
+    s = run.steps[first]
+    log.set_time("step", sequence=first)
+    log.set_time("sim_time", duration=round(first * dt, 9))
+    x, y = s.robot_x_after, 0.5 * s.obstacle_y_after  # between the two boxes' centres
+    log.log(
+        f"world/{e}/collision",
+        rr.LineStrips2D(marks.cross_strips(x, y, 0.13), colors=[COLLISION], radii=0.03),
     )
-    worlds = [
-        rrb.Spatial2DView(
-            origin="/",
-            contents=[
-                "/world",
-                "/world/zone",
-                "/world/lanes",
-                "/world/obstacle/**",
-                f"/world/{entity_name(name)}/**",
-            ],
-            name=f"{name}: {_outcome_title(replay.runs[name], scenario.dt)}",
-            visual_bounds=bounds,
-        )
-        for name in names
-    ]
+    colliders = [n for n, o in replay_outcomes(replay).items() if o["collided"]]
+    text = f"collision: {name}, step {first}"
+    y_text = -0.45 - 0.32 * colliders.index(name)  # stacked: one line per collider
+    anchor = marks.right_of(replay.scenario.robot_start_x - 0.45, y_text, text, ppu)
+    marks.log_text(log, f"world/{e}/collision/label", [anchor], [text], [COLLISION], static=False)
+    # on the risk plot: at this step's risk, inside the zoomed range
+    log.log(f"risk/{e}/collision", rr.Scalars(min(max(s.risk, 0.0), RISK_ZOOM * replay.alpha)))
+    log.log(
+        f"risk/{e}/collision",
+        rr.SeriesPoints(
+            colors=[COLLISION],
+            names=[f"{name}: collision (step {first})"],
+            markers=["cross"],
+            marker_sizes=[8.0],
+        ),
+        static=True,
+    )
+
+
+def _log_errors_static(log, replay, scene: TrialScene, names) -> None:
     law = replay.law
-    errors = rrb.Spatial2DView(
-        origin="/",
-        contents=["/errors/**"],
-        name="(e_p, e_v): 95% ellipses, true (white) vs assumed",
-        visual_bounds=rrb.VisualBounds2D(
-            x_range=[-3.6 * law.sigma_p, 3.6 * law.sigma_p],
-            y_range=[-3.6 * law.sigma_v, 3.6 * law.sigma_v],
+    log.log(
+        "errors/true_covariance",
+        rr.LineStrips2D(
+            [ellipse_strip(law.covariance)], radii=0.011, colors=[(*TRUTH, 150)], draw_order=3.0
         ),
+        static=True,
     )
-    risk = rrb.TimeSeriesView(
-        origin="/risk",
-        name="conflict risk q vs alpha",
-        axis_y=rrb.ScalarAxis(range=(0.0, 1.0)),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
-        axis_x=rrb.TimeAxis(
-            view_range=rrb.TimeRange(
-                start=rrb.TimeRangeBoundary.absolute(seq=0),
-                end=rrb.TimeRangeBoundary.absolute(seq=longest),
-            )
+    ex, ey = scene.errors_box
+    log.log(
+        "errors/axes",
+        rr.LineStrips2D(
+            [[[-ex, 0.0], [ex, 0.0]], [[0.0, -ey], [0.0, ey]]],
+            radii=0.003,
+            colors=[(120, 120, 120)],
+            draw_order=0.0,
         ),
+        static=True,
     )
-    decisions = rrb.StateTimelineView(origin="/decision", name="decisions: go / stop")
-    log = rrb.TextLogView(
-        origin="/",
-        contents=["/decision/**", "/outcome/**"],
-        name="decision log",
-        columns=rrb.TextLogColumns(
-            timeline_columns=[
-                rrb.components.TimelineColumn("step"),
-                rrb.components.TimelineColumn("sim_time", visible=False),
-            ],
-            text_log_columns=[
-                rrb.components.TextLogColumn("loglevel"),
-                rrb.components.TextLogColumn("body"),
-                rrb.components.TextLogColumn("entitypath", visible=False),
-            ],
-        ),
+    ppu = scene.errors_ppu
+    xs = marks.nice_ticks(-ex, ex, 5)
+    xs = xs[(xs > -ex) & (xs < ex)]
+    ys = marks.nice_ticks(-ey, ey, 5)
+    ys = ys[(ys > -ey) & (ys < ey)]
+    marks.log_grid(log, "errors/grid", xs, ys, (-ex, ex), (-ey, ey), radius=0.0015)
+    marks.log_axis_labels(log, "errors/grid/labels", xs=xs, ys=[], x_at=0.0, y_at=-ey, ppu=ppu)
+    # y ticks right of the e_v axis, clear of its name at the top
+    ys = [float(y) for y in ys if y and y < ey - 30.0 / ppu]
+    anchors = [marks.right_of(4.0 / ppu, y, marks.tick_text(y), ppu) for y in ys]
+    anchors += [
+        marks.left_of(ex, 10.0 / ppu, "e_p [m]", ppu),
+        marks.right_of(4.0 / ppu, ey - 8.0 / ppu, "e_v [m/s]", ppu),
+    ]
+    texts = [marks.tick_text(y) for y in ys] + ["e_p [m]", "e_v [m/s]"]
+    marks.log_text(log, "errors/grid/names", anchors, texts, colors=[(150, 150, 150)])
+    entries = [(f"true law (rho {law.rho:+.2f})", TRUTH)]
+    entries += [(name, interface_color(name, i)) for i, name in enumerate(names)]
+    x0 = scene.errors_x[0]
+    widest = max(marks.text_width(text, ppu) for text, _ in entries)
+    marks.log_legend(log, "errors/legend", entries, x0 + 0.5 * widest + 8.0 / ppu, ey, ppu)
+    log.log(
+        "errors/sample",
+        rr.Points2D.from_fields(colors=[TRUTH], radii=0.022, draw_order=6.0),
+        static=True,
     )
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Horizontal(*worlds, errors, column_shares=[1] * len(worlds) + [1.4]),
-            rrb.Horizontal(
-                risk, rrb.Vertical(decisions, log, row_shares=[1.1, 1.3]), column_shares=[1, 1.3]
+    log.log(
+        "errors/history",
+        rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=0.008, draw_order=5.0),
+        static=True,
+    )
+    for i, name in enumerate(names):
+        log.log(
+            f"errors/{entity_name(name)}/covariance",
+            rr.LineStrips2D.from_fields(
+                colors=[interface_color(name, i)], radii=0.0045, draw_order=4.0 + 0.1 * i
             ),
-            row_shares=[1, 1.1],
-        ),
-        rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
-        collapse_panels=True,
+            static=True,
+        )
+
+
+def _log_series_styles(log, replay, names) -> None:
+    """Names, colours and widths of the risk series and the decision series."""
+    log.log(
+        "risk/alpha",
+        rr.SeriesLines(colors=[ALPHA], names=[f"alpha = {replay.alpha:g}"], widths=1.5),
+        static=True,
     )
-
-
-# ----------------------------------------------------------------------------- failures
+    # widest first: where risks coincide, each thinner line shows on a wider one
+    # the view draws series in entity-path order: the first in that order is the widest
+    order = sorted(names, key=entity_name)
+    widths = dict(zip(order, np.linspace(5.0, 1.5, max(len(names), 2)), strict=False))
+    for i, name in enumerate(names):
+        e, color = entity_name(name), interface_color(name, i)
+        log.log(
+            f"risk/{e}",
+            rr.SeriesLines(colors=[color], names=[name], widths=float(widths[name])),
+            static=True,
+        )
+        log.log(
+            f"decision/{e}",
+            rr.SeriesLines(colors=[color], names=[f"{name} go"], widths=1.5),
+            rr.StateConfiguration(
+                values=list(STATES),
+                colors=np.array([rgba32(STATE_COLORS[v]) for v in STATES], dtype=np.uint32),
+            ),
+            static=True,
+        )

@@ -1,0 +1,225 @@
+"""Text, grids, legends and shapes for Rerun 2D views, placed so that labels do not collide.
+
+The viewer draws a label in screen pixels while its anchor is in scene units: the text's
+top edge sits 5 px below the anchor, horizontally centred on it, whatever the zoom. These
+helpers take the view's expected scale (`ppu`, pixels per scene unit at the default
+layout, 1600 x 900) and offset each anchor so that the text lands where it is meant to:
+beside a tick, on a legend line, left of an axis. Scenes here have y pointing up (their
+parent carries the flip), so "below" is a smaller y.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import rerun as rr
+
+from viz.recordings.palette import AXIS, GRID, TEXT
+
+LABEL_DROP_PX = 5.0  # anchor to the text's top edge (viewer constant)
+LINE_PX = 15.0  # height of one line of label text
+CHAR_PX = 7.0  # mean width of one character
+PAD_PX = 6.0  # the label's background reaches this far beyond the text
+
+
+def nice_ticks(lo: float, hi: float, target: int = 5) -> np.ndarray:
+    """Round tick values (1, 2, 2.5 or 5 x 10^k apart) covering [lo, hi]."""
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return np.array([0.0, 1.0])
+    if hi - lo < 1e-12:
+        pad = abs(lo) * 0.1 or 1.0
+        lo, hi = lo - pad, hi + pad
+    raw = (hi - lo) / max(target - 1, 1)
+    magnitude = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * magnitude for m in (1, 2, 2.5, 5, 10) if m * magnitude >= raw)
+    start = math.floor(lo / step + 1e-9) * step
+    stop = math.ceil(hi / step - 1e-9) * step
+    return np.round(np.arange(start, stop + 0.5 * step, step), 12)
+
+
+def tick_text(v: float) -> str:
+    """A tick label: few digits, a true minus sign, no '-0'."""
+    if abs(v) < 1e-12:
+        return "0"
+    return f"{v:.4g}".replace("-", "\u2212")
+
+
+def text_width(text: str, ppu: float) -> float:
+    """Expected width of a label's text [scene units]."""
+    return len(text) * CHAR_PX / ppu
+
+
+def centred_on(x: float, y: float, ppu: float) -> list[float]:
+    """The anchor that centres a one-line label on (x, y)."""
+    return [x, y + (LABEL_DROP_PX + 0.5 * LINE_PX) / ppu]
+
+
+def left_of(x: float, y: float, text: str, ppu: float) -> list[float]:
+    """The anchor of a label that ends just left of x, centred on y."""
+    return centred_on(x - 0.5 * text_width(text, ppu) - PAD_PX / ppu, y, ppu)
+
+
+def right_of(x: float, y: float, text: str, ppu: float) -> list[float]:
+    """The anchor of a label that starts just right of x, centred on y."""
+    return centred_on(x + 0.5 * text_width(text, ppu) + PAD_PX / ppu, y, ppu)
+
+
+def grid_strips(xs, ys, x_range, y_range) -> list[list[list[float]]]:
+    """Vertical lines at xs and horizontal lines at ys, across the given ranges."""
+    (x0, x1), (y0, y1) = x_range, y_range
+    strips = [[[float(x), y0], [float(x), y1]] for x in xs]
+    return strips + [[[x0, float(y)], [x1, float(y)]] for y in ys]
+
+
+def log_grid(stream, entity: str, xs, ys, x_range, y_range, *, radius: float) -> None:
+    """A static grid (thin, under everything) at the given tick values."""
+    strips = grid_strips(xs, ys, x_range, y_range)
+    if strips:
+        stream.log(
+            entity,
+            rr.LineStrips2D(strips, colors=[GRID], radii=radius, draw_order=-10.0),
+            static=True,
+        )
+
+
+def log_axis_labels(
+    stream,
+    entity: str,
+    *,
+    xs,
+    ys,
+    x_at: float,
+    y_at: float,
+    ppu: float,
+    x_name: str = "",
+    y_name: str = "",
+    x_name_at: tuple[float, float] | None = None,
+    y_name_at: tuple[float, float] | None = None,
+) -> None:
+    """Tick labels: xs below the line y = y_at, ys left of the line x = x_at; axis names.
+
+    Args:
+        x_name_at, y_name_at: Where the axis names are centred (default: none drawn).
+    """
+    anchors, labels = [], []
+    for x in xs:
+        anchors.append([float(x), y_at])  # the text hangs below its anchor
+        labels.append(tick_text(float(x)))
+    for y in ys:
+        text = tick_text(float(y))
+        anchors.append(left_of(x_at, float(y), text, ppu))
+        labels.append(text)
+    for name, at in ((x_name, x_name_at), (y_name, y_name_at)):
+        if name and at is not None:
+            anchors.append(centred_on(*at, ppu))
+            labels.append(name)
+    if anchors:
+        stream.log(
+            entity,
+            rr.Points2D(anchors, labels=labels, colors=[AXIS], radii=1e-4, draw_order=20.0),
+            static=True,
+        )
+
+
+def legend_anchors(x: float, y_top: float, n: int, ppu: float) -> list[list[float]]:
+    """Anchors of n legend lines centred on x, the first line's top at y_top."""
+    line = (LINE_PX + 2 * PAD_PX - 2.0) / ppu  # labels' backgrounds just apart
+    return [[x, y_top - LABEL_DROP_PX / ppu - i * line] for i in range(n)]
+
+
+def legend_height(n: int, ppu: float) -> float:
+    """Height of a legend of n lines [scene units]."""
+    return (n * (LINE_PX + 2 * PAD_PX - 2.0) + LABEL_DROP_PX) / ppu
+
+
+def log_legend(stream, entity: str, entries, x: float, y_top: float, ppu: float) -> None:
+    """Coloured labels, one per (text, colour), stacked from y_top down around x."""
+    entries = list(entries)
+    if not entries:
+        return
+    stream.log(
+        entity,
+        rr.Points2D(
+            legend_anchors(x, y_top, len(entries), ppu),
+            labels=[text for text, _ in entries],
+            colors=[color for _, color in entries],
+            radii=1e-4,
+            draw_order=30.0,
+        ),
+        static=True,
+    )
+
+
+def log_text(stream, entity: str, anchors, labels, colors=(TEXT,), static=True) -> None:
+    """Free labels at explicit anchors (see `centred_on`, `left_of`, `right_of`)."""
+    stream.log(
+        entity,
+        rr.Points2D(anchors, labels=labels, colors=list(colors), radii=1e-4, draw_order=30.0),
+        static=static,
+    )
+
+
+def cross_strips(x: float, y: float, half: float) -> list[list[list[float]]]:
+    """Two strokes of an X centred on (x, y)."""
+    return [
+        [[x - half, y - half], [x + half, y + half]],
+        [[x - half, y + half], [x + half, y - half]],
+    ]
+
+
+def ellipse_strip(cov, scale: float, n: int = 64) -> np.ndarray:
+    """Closed polyline (n + 1, 2) of {x : x' cov^-1 x = scale^2} (a segment if singular)."""
+    vals, vecs = np.linalg.eigh(np.asarray(cov, dtype=float))
+    angle = np.linspace(0.0, 2.0 * np.pi, n + 1)
+    circle = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    return scale * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+
+
+def emptiest_corner(xs, ys, x_range, y_range, width: float = 0.3, height: float = 0.4) -> str:
+    """The corner of a plot (left_top, right_top, ...) that covers the fewest data points.
+
+    Each corner is a box of `width` x `height` of the plot; a legend placed there hides the
+    least data.
+    """
+    x = (np.asarray(xs, dtype=float) - x_range[0]) / (x_range[1] - x_range[0])
+    y = (np.asarray(ys, dtype=float) - y_range[0]) / (y_range[1] - y_range[0])
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    counts = {
+        "left_top": np.sum((x < width) & (y > 1 - height)),
+        "right_top": np.sum((x > 1 - width) & (y > 1 - height)),
+        "left_bottom": np.sum((x < width) & (y < height)),
+        "right_bottom": np.sum((x > 1 - width) & (y < height)),
+    }
+    return min(counts, key=lambda corner: (counts[corner], list(counts).index(corner)))
+
+
+def log_cells(
+    log, entity: str, colors, x_range, y_range, *, draw_order: float, index=None, extra=()
+):
+    """A row of filled cells, each an RGB(A) colour, spanning x_range x y_range.
+
+    2D views fill no shape; an image stretched over the rectangle is filled and crisp.
+    With `index` (time columns of `step_index`) the stretching transform is logged at
+    every one of those times rather than statically: `rerun rrd split` drops static
+    transforms. `extra` archetypes (hover values) are logged with the image.
+    """
+    rgba = np.array([tuple(c) + (255,) * (4 - len(c)) for c in colors], dtype=np.uint8)
+    image = np.repeat(rgba[None, :, :], 2, axis=0)  # two rows: no axis of length 1
+    (x0, x1), (y0, y1) = x_range, y_range
+    translation, scale = [x0, y0, 0.0], [(x1 - x0) / len(rgba), (y1 - y0) / 2.0, 1.0]
+    picture = rr.Image(image, color_model="RGBA", draw_order=draw_order)
+    if index is None:
+        stretch = rr.Transform3D(translation=translation, scale=scale)
+        log.log(entity, picture, stretch, *extra, static=True)
+        return
+    log.log(entity, picture, *extra, static=True)
+    n = len(index[0].as_arrow_array())
+    log.send_columns(
+        entity,
+        indexes=index,
+        columns=rr.Transform3D.columns(
+            translation=np.tile(translation, (n, 1)), scale=np.tile(scale, (n, 1))
+        ),
+    )

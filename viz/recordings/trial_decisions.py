@@ -1,0 +1,159 @@
+"""The decision chart of a trial recording: one go/stop lane per interface, on the step axis.
+
+Drawn in a 2D view rather than Rerun's state-timeline view, whose lanes are sorted by entity
+path and titled by it: here the lanes come in the order of the worlds, each titled by the
+interface's registry name (budget:0.5) and its outcome, and a lane holds every step of the
+run (units: one step per unit along x), the final state (arrived / timed out) and a cross
+at the step whose move collided. A cursor (decisions/cursor) follows the time cursor.
+
+Entities: decisions/lanes/<i> (one cell per step; hover: the interface and its counts),
+decisions/labels, decisions/axis, decisions/collisions, decisions/cursor, decisions/legend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+
+from viz.recordings import marks
+from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, TEXT, interface_color
+from viz.recordings.rerun_io import entity_name, step_index
+from viz.recordings.trial_scene import LANE_LABEL_PX, TrialScene
+
+
+def run_states(run, outcome: dict) -> list[str]:
+    """The state of each step (go / stop), then how the run ended (arrived / timed out)."""
+    final = "timed out" if outcome["timed_out"] else "arrived"
+    return [("go" if s.go else "stop") for s in run.steps] + [final]
+
+
+def lane_geometry(scene: TrialScene, i: int) -> tuple[float, float]:
+    """(label line's top, bar centre) of lane i [chart units]; the chart's top is y = 0."""
+    top = -i * scene.lane_pitch
+    return top, top - LANE_LABEL_PX / scene.chart_ppu - 0.5 * scene.lane_bar
+
+
+def _segments(states: list[str]) -> list[tuple[int, int, str]]:
+    """Runs of one state: (first step, last step, state)."""
+    out, start = [], 0
+    for k in range(1, len(states) + 1):
+        if k == len(states) or states[k] != states[start]:
+            out.append((start, k - 1, states[start]))
+            start = k
+    return out
+
+
+def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
+    """Every entity of the decision chart."""
+    ppu = scene.chart_ppu
+    anchors, labels, label_colors, crosses = [], [], [], []
+    for i, (name, run) in enumerate(replay.runs.items()):
+        top, y = lane_geometry(scene, i)
+        states = run_states(run, outcomes[name])
+        hover = rr.AnyValues(
+            interface=name,
+            go_steps=int(sum(s.go for s in run.steps)),
+            stop_steps=int(outcomes[name]["stop_steps"]),
+            end=states[-1],
+        )
+        marks.log_cells(
+            log,
+            f"decisions/lanes/{entity_name(name)}",
+            [STATE_COLORS[state] for state in states],
+            (0.0, float(len(states))),
+            (y - 0.5 * scene.lane_bar, y + 0.5 * scene.lane_bar),
+            draw_order=1.0,
+            extra=[hover],
+        )
+        text = f"{name}: {_lane_summary(outcomes[name])}"
+        anchors.append(marks.right_of(scene.chart_x[0], top - 0.5 * LANE_LABEL_PX / ppu, text, ppu))
+        labels.append(text)
+        label_colors.append(interface_color(name, i))
+        o = outcomes[name]
+        if o["collided"] and 0 <= o["first_collision_step"] < len(run.steps):
+            crosses += marks.cross_strips(o["first_collision_step"] + 0.5, y, 0.45 * scene.lane_bar)
+    marks.log_text(log, "decisions/labels", anchors, labels, colors=label_colors)
+    if crosses:
+        # red on a dark outline: it shows on a red (stop) cell as on a green one
+        outline = rr.LineStrips2D(crosses, radii=0.2 * scene.lane_bar, colors=[(10, 10, 10)])
+        log.log("decisions/collisions", outline, static=True)
+        log.log(
+            "decisions/collisions/cross",
+            rr.LineStrips2D(
+                crosses, radii=0.12 * scene.lane_bar, colors=[COLLISION], draw_order=3.0
+            ),
+            static=True,
+        )
+    _log_axis(log, replay, scene)
+    _log_cursor(log, replay, scene)
+
+
+def _lane_summary(outcome: dict) -> str:
+    head = (
+        f"collision at step {outcome['first_collision_step']}"
+        if outcome["collided"]
+        else "no collision"
+    )
+    end = (
+        "timed out" if outcome["timed_out"] else f"arrived after {outcome['completion_time_s']:g} s"
+    )
+    return f"{head}, {outcome['stop_steps']} stop steps, {end}"
+
+
+def _log_axis(log, replay, scene: TrialScene) -> None:
+    ppu = scene.chart_ppu
+    n_lanes = len(replay.runs)
+    bottom = -n_lanes * scene.lane_pitch
+    longest = max(len(run.steps) for run in replay.runs.values())
+    ticks = marks.nice_ticks(0, longest, 7)
+    ticks = ticks[ticks <= longest]
+    marks.log_grid(
+        log, "decisions/axis", ticks + 0.5, [], scene.chart_x, (bottom, 0.0), radius=0.03
+    )
+    marks.log_text(
+        log,
+        "decisions/axis/steps",
+        [[float(k) + 0.5, bottom] for k in ticks],
+        [f"{int(k)}" for k in ticks],
+        colors=[(150, 150, 150)],
+    )
+    # the key, on one line under the step labels
+    entries = [(state, STATE_COLORS[state]) for state in STATES] + [("x collision", COLLISION)]
+    x = scene.chart_x[0]
+    anchors = []
+    for text, _ in entries:
+        anchors.append(marks.right_of(x, bottom - 38.0 / ppu, text, ppu))
+        x += marks.text_width(text, ppu) + 18.0 / ppu
+    step_text = "step"
+    anchors.append(marks.left_of(scene.chart_x[1], bottom - 38.0 / ppu, step_text, ppu))
+    entries.append((step_text, TEXT))
+    marks.log_text(
+        log,
+        "decisions/legend",
+        anchors,
+        [text for text, _ in entries],
+        colors=[color for _, color in entries],
+    )
+
+
+def _log_cursor(log, replay, scene: TrialScene) -> None:
+    """A vertical line over the lanes at the current step (one row per step)."""
+    dt = replay.scenario.dt
+    longest = max(len(run.steps) for run in replay.runs.values())
+    steps = np.arange(longest + 1)
+    bottom = -len(replay.runs) * scene.lane_pitch
+    x = steps + 0.5
+    strips = np.stack(
+        [np.column_stack([x, np.zeros_like(x)]), np.column_stack([x, np.full_like(x, bottom)])],
+        axis=1,
+    )
+    log.send_columns(
+        "decisions/cursor",
+        indexes=step_index(steps, np.round(steps * dt, 9)),
+        columns=rr.LineStrips2D.columns(strips=strips),
+    )
+    log.log(
+        "decisions/cursor",
+        rr.LineStrips2D.from_fields(colors=[(235, 235, 235)], radii=0.08, draw_order=5.0),
+        static=True,
+    )
