@@ -1,4 +1,4 @@
-"""How long Rerun recordings take to write (targets: SPEC section 8 issue).
+"""How long Rerun recordings take to write (targets: issues 8 and 14).
 
     .venv/bin/python benchmarks/bench_recording.py [--repeats 5]
 
@@ -7,6 +7,7 @@ Measures, on this machine:
      end in fresh processes (median of interleaved runs); target: --rrd adds < 0.3 s;
   2. the parts of that difference: importing viz.recordings.trial (i.e. rerun) in a
      process that already imported sim, and record_trial itself (in-process median);
+     target: record_trial < 0.1 s (recording a trial, beyond importing rerun);
   3. record_collisions for 30 collided trials of a closed-loop batch (rho 0.9, the paper's
      interfaces); target: < 10 s;
   4. threads and resident memory after writing 200 recordings in one process.
@@ -86,11 +87,14 @@ def bench_record_trial(repeats: int, tmp: Path) -> None:
     replay = _replay(PAPER_INTERFACES)
     record_trial(tmp / "warm.rrd", replay)
     times = []
-    for i in range(max(repeats, 5)):
+    for i in range(max(repeats, 9)):
         t0 = time.perf_counter()
         record_trial(tmp / f"t{i}.rrd", replay)
         times.append(time.perf_counter() - t0)
-    print(f"record_trial, {len(replay.runs)} interfaces: {statistics.median(times):.3f} s")
+    median = statistics.median(times)
+    verdict = "within" if median < 0.1 else "OVER"
+    print(f"record_trial, {len(replay.runs)} interfaces: {median:.3f} s "
+          f"(min {min(times):.3f} s; {verdict} the 0.1 s target)")  # fmt: skip
 
 
 def bench_failures(tmp: Path, n: int = 30) -> None:

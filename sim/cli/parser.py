@@ -49,6 +49,12 @@ def _experiments(sub) -> None:
     p = sub.add_parser("trial", help="replay one trial by its index, step by step")
     add_options(p, trial.OPTIONS)
     _add_output(p, out=False, rrd="write the trial as a Rerun recording")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="write the recording (to --rrd, or a temporary file) and open it in the Rerun "
+        "viewer, listening on 127.0.0.1 only",
+    )
 
 
 def _paper(sub) -> None:

@@ -1,9 +1,18 @@
-"""`composim trial`: one trial by its index, step by step, as a table, JSON or a recording."""
+"""`composim trial`: one trial by its index, step by step, as a table, JSON or a recording.
+
+With `--view` the recording is opened in the Rerun viewer, whose server listens on
+127.0.0.1 only; without a display the command says how to open the file instead.
+"""
 
 from __future__ import annotations
 
+import os
+import shlex
+import subprocess
 import sys
+import tempfile
 from dataclasses import asdict
+from pathlib import Path
 
 from sim.cli.columns import STEP_KEYS, TRIAL_COLUMNS
 from sim.cli.common import check_format, config_of, log, rrd_path
@@ -56,6 +65,9 @@ def cmd_trial(args) -> int:
     fmt = check_format(args)
     config = config_of(args, trial.OPTIONS, trial.config_from)
     rrd = rrd_path(args)
+    view = getattr(args, "view", False)
+    if view and rrd is None:
+        rrd = Path(tempfile.mkdtemp(prefix="composim-trial-")) / f"trial{config.index}.rrd"
     replay = trial.replay_trial(config)
     document = trial_document(replay)
     if fmt == "json":
@@ -67,4 +79,41 @@ def cmd_trial(args) -> int:
 
         record_trial(rrd, replay)
         log(f"trial: recording written to {rrd}")
+    if view:
+        open_viewer(rrd)
     return 0
+
+
+def viewer_command(path: Path) -> list[str]:
+    """The Rerun viewer on `path`, its server on loopback only, never a running viewer."""
+    rerun = Path(sys.executable).with_name("rerun")
+    program = str(rerun) if rerun.exists() else "rerun"
+    return [program, "--bind", "127.0.0.1", "--new", str(path)]
+
+
+def has_display() -> bool:
+    """Whether a viewer window can open (on Linux and BSD: an X11 or Wayland display)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def open_viewer(path: Path) -> None:
+    """Start the viewer on the recording and return; without a display, say how instead."""
+    command = viewer_command(path)
+    how = " ".join(shlex.quote(c) for c in command)
+    if not has_display():
+        log(f"trial: no display to open the viewer on; open the recording with: {how}")
+        return
+    try:
+        process = subprocess.Popen(
+            command,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # the viewer outlives this command
+        )
+    except OSError as exc:
+        log(f"trial: cannot start the viewer ({exc.strerror}); open the recording with: {how}")
+        return
+    log(f"trial: viewer started (pid {process.pid}), listening on 127.0.0.1 only")

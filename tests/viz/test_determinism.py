@@ -4,7 +4,8 @@ outside what rerun-sdk 0.41 fills in itself.
 What is compared, and why not the whole file: every chunk of both stores (the data and
 the default layout), with its row ids, chunk id and Arrow payload, in file order, and the
 recording id, are identical; so is every byte of the file up to its footer, except (1) the
-ids of the store-info messages (creation-time TUIDs, in the first 512 bytes) and (2) the
+ids of the store-info messages and of the blueprint's activation command (creation-time
+TUIDs) and (2) the
 blueprint store's id (a random UUID the SDK gives every blueprint, with no API to set it).
 The footer, an index of the file's chunks, differs: the SDK writes its two stores in no
 fixed order (and so its length can differ by a few dozen bytes). `rerun rrd compare`
@@ -32,7 +33,9 @@ from viz.recordings.trial import record_trial
 
 RERUN = Path(sys.executable).parent / "rerun"
 BLUEPRINT_ID = re.compile(rb"rec_[0-9a-f]{32}")
-STORE_INFO_END = 512  # the stream header and the store-info messages end before this
+# A message's id, a TUID (two fixed64: time, then counter) in the envelope of a store-info
+# message (field 1) or of the blueprint's activation command (field 6).
+MESSAGE_ID = re.compile(rb"[\n2]\x12\t[\s\S]{8}\x11[\s\S]{8}")
 
 
 def _chunks(path: Path) -> list[tuple]:
@@ -47,8 +50,8 @@ def _chunks(path: Path) -> list[tuple]:
 
 def _footer_start(data: bytes) -> int:
     """Where the footer begins: the stream footer's last 32 bytes point at it."""
-    start, _length = struct.unpack("<QQ", data[-32:-16])
-    return int(start) - 64  # minus its message header
+    start, _length = struct.unpack("<QQ", bytes(data[-32:-16]))
+    return int(start) - 16  # minus its message header (kind and length, u64 each)
 
 
 def _writers():
@@ -90,23 +93,27 @@ def test_the_same_inputs_give_the_same_chunks_ids_and_order(written, kind):
         assert batch_a.equals(batch_b), entity_a  # row ids included
         assert batch_a.schema.metadata == batch_b.schema.metadata, entity_a
     reader_a, reader_b = rr.chunk.RrdReader(str(a)), rr.chunk.RrdReader(str(b))
-    assert reader_a.recordings()[0].recording_id == reader_b.recordings()[0].recording_id
+    for store in ("recording_id", "application_id"):
+        assert getattr(reader_a.recordings()[0], store) == getattr(reader_b.recordings()[0], store)
 
 
 @pytest.mark.parametrize("kind", ["trial", "closedloop", "openloop"])
 def test_the_bytes_differ_only_where_the_sdk_chooses(written, kind):
-    a, b = (p.read_bytes() for p in written[kind])
+    a, b = (bytearray(p.read_bytes()) for p in written[kind])
     footer = _footer_start(a)
     assert _footer_start(b) == footer  # everything before the footer has the same length
-    masked = []
-    for data in (a[:footer], b[:footer]):
-        data = bytearray(data)
+    for data in (a, b):
         for match in BLUEPRINT_ID.finditer(bytes(data)):
             data[match.start() : match.end()] = b"rec_" + b"0" * 32
-        masked.append(np.frombuffer(bytes(data), dtype=np.uint8))
-    differ = np.flatnonzero(masked[0] != masked[1])
-    assert np.all(differ < STORE_INFO_END), differ[:10]
-    assert len(differ) <= 4 * 16  # the store-info messages' 16-byte ids
+    a, b = (np.frombuffer(bytes(data[:footer]), np.uint8) for data in (a, b))
+    differ = np.flatnonzero(a != b)
+    # what differs lies in message ids, at the same offsets in both files
+    ids = {m.start() for m in MESSAGE_ID.finditer(a.tobytes())}
+    ids &= {m.start() for m in MESSAGE_ID.finditer(b.tobytes())}
+    windows = sorted({start for start in ids for p in differ if start <= p < start + 20})
+    outside = [p for p in differ if not any(w <= p < w + 20 for w in windows)]
+    assert not outside, outside[:10]
+    assert len(windows) <= 8  # store infos (recording, blueprint) and the activation
     proc = subprocess.run(
         [str(RERUN), "rrd", "compare", str(written[kind][0]), str(written[kind][1])],
         capture_output=True,
@@ -126,11 +133,14 @@ def test_no_wall_clock_time_is_written(written):
                 assert "RecordingInfo:start_time" not in names
 
 
-def test_different_trials_get_different_recording_ids(tmp_path):
-    ids = set()
+def test_different_trials_get_different_ids(tmp_path):
+    stores = []
     for index in (40, 41):
         replay = replay_trial(TrialConfig(index=index, rho=0.9, interfaces=("oracle",)))
         record_trial(tmp_path / f"t{index}.rrd", replay)
-        ids.add(rr.chunk.RrdReader(str(tmp_path / f"t{index}.rrd")).recordings()[0].recording_id)
-    # the viewer merges files that share an application id and a recording id
-    assert len(ids) == 2
+        stores.append(rr.chunk.RrdReader(str(tmp_path / f"t{index}.rrd")).recordings()[0])
+    # the viewer merges files that share both ids, and shows every file of one
+    # application id in the layout of the first one opened
+    assert stores[0].recording_id != stores[1].recording_id
+    assert stores[0].application_id != stores[1].application_id
+    assert all(s.application_id.startswith("composim_trial-") for s in stores)

@@ -27,9 +27,14 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from viz.recordings import batch_common as bc
-from viz.recordings.palette import interface_color
+from viz.recordings.palette import COLOR_WORDS, interface_color
 from viz.recordings.plot import Series, log_plot
-from viz.recordings.rerun_io import content_id, entity_name, write_recording
+from viz.recordings.rerun_io import (
+    application_id_of,
+    content_id,
+    entity_name,
+    write_recording,
+)
 
 CLOSEDLOOP_APPLICATION_ID = "composim_closedloop"
 CLOSEDLOOP_STATS: dict[str, str] = {  # statistic -> axis label
@@ -100,12 +105,13 @@ def record_closedloop(path: Path, config, rows: list[dict]) -> None:
     """
     study = ClosedLoopStudy(config, rows)
     frame = bc.figure_frame(len(study.drawn), study.interfaces)
+    recording_id = content_id("closedloop", json.dumps(rows, sort_keys=True, default=str))
     write_recording(
         Path(path),
-        CLOSEDLOOP_APPLICATION_ID,
+        application_id_of(CLOSEDLOOP_APPLICATION_ID, recording_id),
         lambda stream: _log(stream, study, frame),
         _blueprint(study, frame),
-        recording_id=content_id("closedloop", json.dumps(rows, sort_keys=True, default=str)),
+        recording_id=recording_id,
     )
 
 
@@ -201,7 +207,7 @@ def _series_tab(study: ClosedLoopStudy, s: Slice):
             bc.series_view(
                 f"/{s.prefix}/{stat}",
                 [entity_name(n) for n in study.interfaces if study.mine(s, n)],
-                f"{CLOSEDLOOP_STATS[stat]} (x: {timeline})",
+                f"{CLOSEDLOOP_STATS[stat]} (x: {s.x_key} x {scale}, on {timeline})",
                 [round(v * scale) for v in sorted({r[s.x_key] for r in s.rows})],
                 points,
                 bc.series_height(len(study.drawn), cols),
@@ -219,19 +225,19 @@ def _key(study: ClosedLoopStudy):
         f"#### Closed loop, {trials} matched trials per condition",
         "",
         f"Each figure: a statistic against **{x}** (ticks at the values run), one line per",
-        f"interface, at one {other} per tab. Bars: +-1 Monte Carlo standard error.",
+        f"interface, at one {other} per tab. Bars: \u00b11 Monte Carlo standard error.",
         "Hover a marker for its interface, value and se.",
         "",
-        "Interfaces are in colour; the same colour is the same interface in every recording.",
+        "Colours: "
+        + ", ".join(f"{n} {COLOR_WORDS.get(n.partition(':')[0], 'pink')}" for n in study.interfaces)
+        + " (the same in every recording; none is used for go, stop or collision).",
     ]
     if skipped:
         lines += ["", f"Not drawn, 0 in every condition: {', '.join(skipped)}."]
-    timeline = study.timelines[x][0]
+    timeline, scale = study.timelines[x]
     lines += [
         "",
-        f"**series** tabs: the same numbers in Rerun's time-series view, on the `{timeline}`",
-        f"timeline ({x} x {study.timelines[x][1]}: {x} = {study.figure_slices[0].rows[0][x]:g}"
-        f" is {round(study.figure_slices[0].rows[0][x] * study.timelines[x][1])}).",
-        "**rows**: every result row.",
+        f"**series**: the same numbers in Rerun's time-series views, against the `{timeline}`",
+        f"timeline ({x} x {scale}). **rows**: every result row.",
     ]
     return rr.TextDocument("\n".join(lines) + "\n", media_type="text/markdown")

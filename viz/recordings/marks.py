@@ -17,6 +17,8 @@ import rerun as rr
 
 from viz.recordings.palette import AXIS, GRID, TEXT
 
+AXIS_TEXT = (150, 150, 150)  # axis names and tick labels inside a scene
+
 LABEL_DROP_PX = 5.0  # anchor to the text's top edge (viewer constant)
 LINE_PX = 15.0  # height of one line of label text
 CHAR_PX = 7.0  # mean width of one character
@@ -65,60 +67,56 @@ def right_of(x: float, y: float, text: str, ppu: float) -> list[float]:
     return centred_on(x + 0.5 * text_width(text, ppu) + PAD_PX / ppu, y, ppu)
 
 
-def grid_strips(xs, ys, x_range, y_range) -> list[list[list[float]]]:
-    """Vertical lines at xs and horizontal lines at ys, across the given ranges."""
+def grid_strips(xs, ys, x_range, y_range) -> np.ndarray:
+    """Vertical lines at xs and horizontal lines at ys, across the given ranges: (n, 2, 2)."""
     (x0, x1), (y0, y1) = x_range, y_range
     strips = [[[float(x), y0], [float(x), y1]] for x in xs]
-    return strips + [[[x0, float(y)], [x1, float(y)]] for y in ys]
+    strips += [[[x0, float(y)], [x1, float(y)]] for y in ys]
+    return np.array(strips, dtype=float).reshape(-1, 2, 2)
 
 
-def log_grid(stream, entity: str, xs, ys, x_range, y_range, *, radius: float) -> None:
-    """A static grid (thin, under everything) at the given tick values."""
-    strips = grid_strips(xs, ys, x_range, y_range)
-    if strips:
-        stream.log(
-            entity,
-            rr.LineStrips2D(strips, colors=[GRID], radii=radius, draw_order=-10.0),
-            static=True,
-        )
+def grid(xs, ys, x_range, y_range, *, radius: float) -> rr.LineStrips2D:
+    """A grid (thin, under everything) at the given tick values."""
+    return rr.LineStrips2D(
+        grid_strips(xs, ys, x_range, y_range), colors=[GRID], radii=radius, draw_order=-10.0
+    )
 
 
-def log_axis_labels(
-    stream,
-    entity: str,
-    *,
-    xs,
-    ys,
-    x_at: float,
-    y_at: float,
-    ppu: float,
-    x_name: str = "",
-    y_name: str = "",
-    x_name_at: tuple[float, float] | None = None,
-    y_name_at: tuple[float, float] | None = None,
-) -> None:
-    """Tick labels: xs below the line y = y_at, ys left of the line x = x_at; axis names.
+class Labels:
+    """Labels of one entity, gathered from several helpers, drawn as one Points2D."""
 
-    Args:
-        x_name_at, y_name_at: Where the axis names are centred (default: none drawn).
-    """
-    anchors, labels = [], []
-    for x in xs:
-        anchors.append([float(x), y_at])  # the text hangs below its anchor
-        labels.append(tick_text(float(x)))
-    for y in ys:
-        text = tick_text(float(y))
-        anchors.append(left_of(x_at, float(y), text, ppu))
-        labels.append(text)
-    for name, at in ((x_name, x_name_at), (y_name, y_name_at)):
-        if name and at is not None:
-            anchors.append(centred_on(*at, ppu))
-            labels.append(name)
-    if anchors:
-        stream.log(
-            entity,
-            rr.Points2D(anchors, labels=labels, colors=[AXIS], radii=1e-4, draw_order=20.0),
-            static=True,
+    def __init__(self):
+        self.anchors: list[list[float]] = []
+        self.texts: list[str] = []
+        self.colors: list[tuple] = []
+
+    def add(self, anchors, texts, color=TEXT) -> Labels:
+        """Labels at explicit anchors (see `centred_on`, `left_of`, `right_of`)."""
+        colors = color if isinstance(color, list) else [color] * len(texts)
+        self.anchors += [list(map(float, a)) for a in anchors]
+        self.texts += list(texts)
+        self.colors += colors
+        return self
+
+    def axis(self, *, xs=(), ys=(), x_at: float, y_at: float, ppu: float, color=AXIS) -> Labels:
+        """Tick labels: xs below the line y = y_at, ys left of the line x = x_at."""
+        anchors = [[float(x), y_at] for x in xs]  # the text hangs below its anchor
+        texts = [tick_text(float(x)) for x in xs]
+        for y in ys:
+            text = tick_text(float(y))
+            anchors.append(left_of(x_at, float(y), text, ppu))
+            texts.append(text)
+        return self.add(anchors, texts, color)
+
+    def legend(self, entries, x: float, y_top: float, ppu: float) -> Labels:
+        """Coloured labels, one per (text, colour), stacked from y_top down around x."""
+        entries = list(entries)
+        anchors = legend_anchors(x, y_top, len(entries), ppu)
+        return self.add(anchors, [t for t, _ in entries], [c for _, c in entries])
+
+    def points(self, draw_order: float = 30.0) -> rr.Points2D:
+        return rr.Points2D(
+            self.anchors, labels=self.texts, colors=self.colors, radii=1e-4, draw_order=draw_order
         )
 
 
@@ -131,33 +129,6 @@ def legend_anchors(x: float, y_top: float, n: int, ppu: float) -> list[list[floa
 def legend_height(n: int, ppu: float) -> float:
     """Height of a legend of n lines [scene units]."""
     return (n * (LINE_PX + 2 * PAD_PX - 2.0) + LABEL_DROP_PX) / ppu
-
-
-def log_legend(stream, entity: str, entries, x: float, y_top: float, ppu: float) -> None:
-    """Coloured labels, one per (text, colour), stacked from y_top down around x."""
-    entries = list(entries)
-    if not entries:
-        return
-    stream.log(
-        entity,
-        rr.Points2D(
-            legend_anchors(x, y_top, len(entries), ppu),
-            labels=[text for text, _ in entries],
-            colors=[color for _, color in entries],
-            radii=1e-4,
-            draw_order=30.0,
-        ),
-        static=True,
-    )
-
-
-def log_text(stream, entity: str, anchors, labels, colors=(TEXT,), static=True) -> None:
-    """Free labels at explicit anchors (see `centred_on`, `left_of`, `right_of`)."""
-    stream.log(
-        entity,
-        rr.Points2D(anchors, labels=labels, colors=list(colors), radii=1e-4, draw_order=30.0),
-        static=static,
-    )
 
 
 def cross_strips(x: float, y: float, half: float) -> list[list[list[float]]]:

@@ -25,9 +25,14 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from viz.recordings import batch_common as bc
-from viz.recordings.palette import ALPHA, interface_color
+from viz.recordings.palette import ALPHA, COLOR_WORDS, interface_color
 from viz.recordings.plot import Frame, Series, log_plot
-from viz.recordings.rerun_io import content_id, entity_name, write_recording
+from viz.recordings.rerun_io import (
+    application_id_of,
+    content_id,
+    entity_name,
+    write_recording,
+)
 
 OPENLOOP_APPLICATION_ID = "composim_openloop"
 OPENLOOP_STATS: dict[str, str] = {
@@ -75,12 +80,13 @@ def record_openloop(path: Path, config, rows: list[dict]) -> None:
         rows: The open-loop JSON rows (one per rho x horizon x interface).
     """
     study = OpenLoopStudy(config, rows)
+    recording_id = content_id("openloop", json.dumps(rows, sort_keys=True, default=str))
     write_recording(
         Path(path),
-        OPENLOOP_APPLICATION_ID,
+        application_id_of(OPENLOOP_APPLICATION_ID, recording_id),
         lambda stream: _log(stream, study),
         _blueprint(study),
-        recording_id=content_id("openloop", json.dumps(rows, sort_keys=True, default=str)),
+        recording_id=recording_id,
     )
 
 
@@ -252,7 +258,7 @@ def _series_tab(study: OpenLoopStudy, h: float) -> rrb.Container:
             bc.series_view(
                 f"/{p}/{stat}",
                 [entity_name(n) for n in at],
-                f"{label} (x: {study.timeline})",
+                f"{label} (x: rho x {study.scale}, on {study.timeline})",
                 ticks,
                 points,
                 bc.series_height(len(specs), 4),
@@ -273,6 +279,10 @@ def _key(study: OpenLoopStudy) -> rr.TextDocument:
         "",
         "**scores**: Gaussian NLL, Brier score and ECE of the conflict risk, and the",
         "variance each interface predicts. Hover a marker for its values.",
+        "",
+        "Colours: "
+        + ", ".join(f"{n} {COLOR_WORDS.get(n.partition(':')[0], 'pink')}" for n in study.interfaces)
+        + "; white and gold: the position and velocity modules.",
         "",
         f"**series**: the same numbers in Rerun's time-series view, on `{study.timeline}`",
         f"(rho x {study.scale}). **rows**: every result row.",

@@ -10,6 +10,8 @@ of `viz.figures.paper`, made for white paper, use their own palette).
 
 from __future__ import annotations
 
+import numpy as np
+
 RGB = tuple[int, int, int]
 
 # Interfaces, by kind (budget:0.3 and budget:0.7 share one colour).
@@ -67,3 +69,8 @@ def rgba32(color: tuple) -> int:
     """0xRRGGBBAA of an RGB(A) tuple (StateConfiguration takes packed colours)."""
     r, g, b, *a = color
     return (r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255)
+
+
+def packed(color: tuple, n: int) -> np.ndarray:
+    """A colour for each of n rows, packed (the fastest form for the SDK to convert)."""
+    return np.full(n, rgba32(color), dtype=np.uint32)

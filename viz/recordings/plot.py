@@ -2,7 +2,7 @@
 
 Rerun's time-series view can only plot against a timeline (integers or times) and has no
 error bars. For batch statistics against rho or alpha a plain figure reads better: a line
-and markers per interface at the actual parameter values, +-1 se error bars, a legend
+and markers per interface at the actual parameter values, ±1 se error bars, a legend
 beside the frame, values on hover (interface, x, value, se on each marker).
 
 A figure's scene unit is one pixel of its view at the default layout (`Frame`: the view's

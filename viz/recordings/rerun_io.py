@@ -41,6 +41,7 @@ __all__ = [
     "FLIP_Y",
     "TRUTH_COLOR",
     "ChunkLog",
+    "application_id_of",
     "content_id",
     "entity_name",
     "flip_y_columns",
@@ -76,6 +77,17 @@ def content_id(kind: str, *parts: object) -> str:
     """
     digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
     return f"{kind}-{digest}"
+
+
+def application_id_of(base: str, recording_id: str) -> str:
+    """The application id of a recording whose layout is its own: `base` and its digest.
+
+    The viewer keeps one layout per application id: a file opened beside another file of
+    the same application id is shown in the first one's layout, whatever its own. Each
+    recording here has a layout fitted to its data (titles, bounds, tabs), so each gets an
+    application id of its own; the same recording always gets the same one.
+    """
+    return f"{base}-{recording_id.rsplit('-', 1)[-1][:8]}"
 
 
 def step_index(steps, t) -> list[rr.TimeColumn]:
@@ -154,33 +166,42 @@ class ChunkLog:
 
     def _add(self, entity: str, indexes, columns, n: int) -> None:
         """One chunk: a record batch in Rerun's chunk layout, with the next ids."""
-        ids = np.empty((n, 2), dtype=">u8")
-        ids[:, 0] = ID_TIME_NS
-        ids[:, 1] = self._next + np.arange(n, dtype=np.uint64)
-        chunk_id = np.array([ID_TIME_NS, self._next + n], dtype=">u8").tobytes().hex().upper()
+        first = self._next
         self._next += n + 1
+        ids = np.empty((n, 2), dtype=">u8")  # a TUID: time, then counter, big-endian
+        ids[:, 0] = ID_TIME_NS
+        ids[:, 1] = np.arange(first, first + n, dtype=np.uint64)
         fields = [_ROW_ID_FIELD]
-        arrays = [pa.FixedSizeBinaryArray.from_buffers(pa.binary(16), n, [None, pa.py_buffer(ids)])]
+        arrays = [pa.FixedSizeBinaryArray.from_buffers(_TUID, n, [None, pa.py_buffer(ids)])]
         for column in indexes:
             times = column.times
-            ordered = n < 2 or bool(np.all(np.diff(times.to_numpy(zero_copy_only=False)) >= 0))
-            fields.append(_index_field(column.timeline, times.type, ordered))
+            fields.append(_index_field(column.timeline, times.type, _ascending(times)))
             arrays.append(times)
         for descriptor, values in columns:
             fields.append(_data_field(descriptor, values.type))
             arrays.append(values)
-        path = entity if entity.startswith("/") else f"/{entity}"
-        schema = pa.schema(
-            fields,
-            metadata={
-                b"sorbet:version": b"0.1.4",
-                b"rerun:id": f"chunk_{chunk_id}".encode(),
-                b"rerun:entity_path": path.encode(),
-            },
-        )
+        metadata = {
+            b"sorbet:version": b"0.1.4",
+            b"rerun:id": f"chunk_{ID_TIME_NS:016X}{first + n:016X}".encode(),
+            b"rerun:entity_path": (entity if entity[0] == "/" else "/" + entity).encode(),
+        }
+        batch = pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
         # a batch with its row ids and chunk id is taken as is (ids kept)
-        (chunk,) = Chunk.from_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
+        (chunk,) = Chunk.from_record_batch(batch)
         self.chunks.append(chunk)
+
+
+_TUID = pa.binary(16)
+
+
+def _ascending(times: pa.Array) -> bool:
+    """Whether an index column never decreases (read in place: int64 and duration[ns])."""
+    if len(times) < 2:
+        return True
+    values = np.frombuffer(
+        times.buffers()[1], dtype=np.int64, count=len(times), offset=8 * times.offset
+    )
+    return bool(np.all(values[1:] >= values[:-1]))
 
 
 @functools.cache
@@ -331,11 +352,12 @@ def _write_stream(tmp: str, application_id: str, recording_id: str, chunks, blue
     try:
         stream.save(tmp)
         with stream:  # on exit: flush, then finalise the file sink (writes the footer)
-            if layout is not None:
-                # before the data, which passes through the batcher: a fixed order in the
-                # file; active as well as default: each file's layout matches its entities
-                send_blueprint(stream, application_id, layout)
             stream.send_chunks(chunks)
+            if layout is not None:
+                # every data message first (they pass through the batcher): a fixed order
+                # in the file; active as well as default: the file's layout is its own
+                stream.flush()
+                send_blueprint(stream, application_id, layout)
     finally:
         del stream
         # frees the native threads of streams no longer referenced (2 per stream)

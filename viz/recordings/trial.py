@@ -57,9 +57,11 @@ from viz.recordings.palette import (
     ZONE,
     ZONE_EDGE,
     interface_color,
+    packed,
     rgba32,
 )
 from viz.recordings.rerun_io import (
+    application_id_of,
     content_id,
     entity_name,
     flip_y_columns,
@@ -116,12 +118,13 @@ def record_trial(path: Path, replay) -> None:
     """
     scene = TrialScene.of(replay)
     outcomes = replay_outcomes(replay)
+    recording_id = content_id("trial", asdict(replay.config), list(replay.runs))
     write_recording(
         Path(path),
-        APPLICATION_ID,
+        application_id_of(APPLICATION_ID, recording_id),
         lambda log: _log_trial(log, replay, scene, outcomes),
         trial_blueprint(replay, scene, outcomes),
-        recording_id=content_id("trial", asdict(replay.config), list(replay.runs)),
+        recording_id=recording_id,
     )
 
 
@@ -138,19 +141,39 @@ def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
         log.send_columns(parent, *flip_y_columns(steps, t))
     _log_world_static(log, replay, scene, names, step_index(steps, t))
     _log_errors_static(log, replay, scene, names)
-    _log_series_styles(log, replay, names)
     _log_obstacle(log, replay, longest)
     index = step_index(steps[:n], t[:n])
     log.send_columns(
-        "risk/alpha", indexes=index, columns=rr.Scalars.columns(scalars=np.full(n, replay.alpha))
+        "risk/alpha",
+        indexes=index,
+        columns=[
+            *rr.Scalars.columns(scalars=np.full(n, replay.alpha)),
+            *series_style(n, ALPHA, f"alpha = {replay.alpha:g}", 1.5),
+        ],
     )
     e = np.column_stack([longest.column("e_p"), longest.column("e_v")])
-    log.send_columns("errors/sample", indexes=index, columns=rr.Points2D.columns(positions=e))
+    log.send_columns(
+        "errors/sample",
+        indexes=index,
+        columns=rr.Points2D.columns(
+            positions=e,
+            colors=packed(TRUTH, n),
+            radii=np.full(n, 0.022, np.float32),
+            draw_order=np.full(n, 6.0, np.float32),
+        ),
+    )
     history = np.concatenate([e[: k + 1] for k in range(n)])
     log.send_columns(
         "errors/history",
         indexes=index,
-        columns=rr.Points2D.columns(positions=history).partition(np.arange(1, n + 1)),
+        columns=[
+            *rr.Points2D.columns(positions=history).partition(np.arange(1, n + 1)),
+            *rr.Points2D.columns(
+                colors=packed((150, 150, 150), n),
+                radii=np.full(n, 0.008, np.float32),
+                draw_order=np.full(n, 5.0, np.float32),
+            ),
+        ],
     )
     for i, (name, run) in enumerate(replay.runs.items()):
         _log_interface(log, replay, name, run, outcomes[name], n, scene, i)
@@ -219,27 +242,18 @@ def robot_slot(replay, i: int) -> tuple[float, float, float]:
 
 def _log_world_static(log, replay, scene: TrialScene, names, index) -> None:
     scenario, r = replay.scenario, replay.radius
-    w = scenario.collision_half_width
-    log.log(
-        "world/zone",
-        rr.Boxes2D(
-            centers=[[0.0, 0.0]],
-            half_sizes=[[w, r]],
-            colors=[ZONE_EDGE],
-            radii=0.01,
-            draw_order=1.0,
-        ),
-        static=True,
-    )
-    marks.log_cells(log, "world/zone/fill", [ZONE], (-w, w), (-r, r), draw_order=-5.0, index=index)
+    w, ppu = scenario.collision_half_width, scene.world_ppu
     x0, x1 = scene.band_x[0] - 0.16, scene.band_x[-1] + 0.16
+    zone = rr.Boxes2D(
+        centers=[[0.0, 0.0]], half_sizes=[[w, r]], colors=[ZONE_EDGE], radii=0.01, draw_order=1.0
+    )
+    label = marks.Labels().add(
+        [marks.right_of(x1, r + 0.12, "conflict zone", ppu)], ["conflict zone"]
+    )
+    log.log("world/zone", zone, label.points(), static=True)
+    marks.log_cells(log, "world/zone/fill", [ZONE], (-w, w), (-r, r), draw_order=-5.0, index=index)
     marks.log_cells(
         log, "world/conflict_range", [ZONE], (x0, x1), (-r, r), draw_order=-5.0, index=index
-    )
-    ppu = scene.world_ppu
-    zone_text = "conflict zone"
-    marks.log_text(
-        log, "world/zone/label", [marks.right_of(x1, r + 0.12, zone_text, ppu)], [zone_text]
     )
     _log_lanes(log, replay, scene)
     _log_world_grid(log, scene)
@@ -247,83 +261,40 @@ def _log_world_static(log, replay, scene: TrialScene, names, index) -> None:
     entries += [("obstacle (truth)", TRUTH), ("its estimate", ESTIMATE)]
     widest = max(marks.text_width(text, ppu) for text, _ in entries)
     x_legend = scene.world_x[0] + 0.6 + 0.5 * widest
-    marks.log_legend(log, "world/legend", entries, x_legend, scene.world_y[1] - 0.15, ppu)
-    _log_world_styles(log, replay, names)
+    legend = marks.Labels().legend(entries, x_legend, scene.world_y[1] - 0.15, ppu)
+    log.log("world/legend", legend.points(), static=True)
 
 
 def _log_lanes(log, replay, scene: TrialScene) -> None:
     scenario = replay.scenario
-    log.log(
-        "world/lanes",
-        rr.LineStrips2D(
-            [
-                [[scenario.robot_start_x, 0.0], [scenario.goal_x, 0.0]],
-                [[0.0, scene.world_y[0] + 0.6], [0.0, scene.world_y[1]]],
-                [[scenario.goal_x, -0.35], [scenario.goal_x, 0.35]],
-            ],
-            radii=[0.01, 0.01, 0.025],
-            colors=[LANE, LANE, TEXT],
-            draw_order=0.0,
-        ),
-        static=True,
+    lanes = rr.LineStrips2D(
+        [
+            [[scenario.robot_start_x, 0.0], [scenario.goal_x, 0.0]],
+            [[0.0, scene.world_y[0] + 0.6], [0.0, scene.world_y[1]]],
+            [[scenario.goal_x, -0.35], [scenario.goal_x, 0.35]],
+        ],
+        radii=[0.01, 0.01, 0.025],
+        colors=[LANE, LANE, TEXT],
+        draw_order=0.0,
     )
-    marks.log_text(
-        log,
-        "world/lanes/labels",
-        [marks.centred_on(scenario.robot_start_x, 0.36, scene.world_ppu), [scenario.goal_x, -0.4]],
-        ["start", "goal"],
-    )
+    start = marks.centred_on(scenario.robot_start_x, 0.36, scene.world_ppu)
+    labels = marks.Labels().add([start, [scenario.goal_x, -0.4]], ["start", "goal"])
+    log.log("world/lanes", lanes, labels.points(), static=True)
 
 
 def _log_world_grid(log, scene: TrialScene) -> None:
     (x0, x1), (y0, y1) = scene.world_x, scene.world_y
+    ppu = scene.world_ppu
     xs = np.arange(np.ceil(x0), np.floor(x1) + 1)
     ys = np.arange(np.ceil(y0 + 0.7), np.floor(y1 - 0.2) + 1)
-    marks.log_grid(log, "world/grid", xs, ys, (x0, x1), (y0, y1), radius=0.006)
-    ppu = scene.world_ppu
-    marks.log_axis_labels(
-        log,
-        "world/grid/labels",
-        xs=xs,
-        ys=ys,
-        x_at=x0 + 0.4,
-        y_at=y0 + 0.3,
-        ppu=ppu,
-        x_name="x [m]",
-        x_name_at=(x1 - 0.3, y0 + 0.55),
-        y_name="y [m]",
-        y_name_at=(x0 + 0.3, y1 - 0.3 - marks.legend_height(0, ppu)),
-    )
-
-
-def _log_world_styles(log, replay, names) -> None:
-    log.log(
-        "world/obstacle",
-        rr.Boxes2D.from_fields(colors=[TRUTH], radii=0.02, draw_order=4.0),
-        static=True,
-    )
-    log.log(
-        "world/obstacle/estimate",
-        rr.Points2D.from_fields(colors=[ESTIMATE], radii=0.06, draw_order=5.0),
-        rr.Arrows2D.from_fields(colors=[ESTIMATE], radii=0.02, draw_order=5.0),
-        static=True,
-    )
-    for i, name in enumerate(names):
-        e, color = entity_name(name), interface_color(name, i)
-        log.log(
-            f"world/{e}/robot",
-            rr.Boxes2D.from_fields(colors=[color], radii=0.012, draw_order=6.0 + 0.1 * i),
-            rr.Points2D.from_fields(
-                colors=[color], radii=robot_slot(replay, i)[2], draw_order=6.5 + 0.1 * i
-            ),
-            static=True,
-        )
-        log.log(
-            f"world/{e}/prediction",
-            rr.Boxes2D.from_fields(colors=[color], radii=0.012, draw_order=2.0),
-            rr.Points2D.from_fields(colors=[color], radii=0.05, draw_order=3.0),
-            static=True,
-        )
+    labels = marks.Labels().axis(xs=xs, ys=ys, x_at=x0 + 0.4, y_at=y0 + 0.3, ppu=ppu)
+    names_at = [
+        marks.centred_on(x1 - 0.3, y0 + 0.55, ppu),
+        marks.centred_on(x0 + 0.3, y1 - 0.3 - marks.legend_height(0, ppu), ppu),
+    ]
+    labels.add(names_at, ["x [m]", "y [m]"], marks.AXIS_TEXT)
+    grid = marks.grid(xs, ys, (x0, x1), (y0, y1), radius=0.006)
+    log.log("world/grid", grid, labels.points(draw_order=20.0), static=True)
 
 
 def _log_obstacle(log, replay, longest) -> None:
@@ -337,7 +308,11 @@ def _log_obstacle(log, replay, longest) -> None:
         indexes=step_index(steps, t),
         columns=[
             *rr.Boxes2D.columns(
-                centers=np.column_stack([zeros, y]), half_sizes=np.full((n + 1, 2), 0.5 * w)
+                centers=np.column_stack([zeros, y]),
+                half_sizes=np.full((n + 1, 2), 0.5 * w),
+                colors=packed(TRUTH, n + 1),
+                radii=np.full(n + 1, 0.02, np.float32),
+                draw_order=np.full(n + 1, 4.0, np.float32),
             ),
             *rr.AnyValues.columns(y_m=y, v_mps=np.full(n + 1, replay.obstacle_speed)),
         ],
@@ -348,8 +323,19 @@ def _log_obstacle(log, replay, longest) -> None:
         "world/obstacle/estimate",
         indexes=step_index(steps[:n], t[:n]),
         columns=[
-            *rr.Points2D.columns(positions=estimate),
-            *rr.Arrows2D.columns(origins=estimate, vectors=np.column_stack([zeros[:n], v_hat])),
+            *rr.Points2D.columns(
+                positions=estimate,
+                colors=packed(ESTIMATE, n),
+                radii=np.full(n, 0.06, np.float32),
+                draw_order=np.full(n, 5.0, np.float32),
+            ),
+            *rr.Arrows2D.columns(
+                origins=estimate,
+                vectors=np.column_stack([zeros[:n], v_hat]),
+                colors=packed(ESTIMATE, n),
+                radii=np.full(n, 0.02, np.float32),
+                draw_order=np.full(n, 5.0, np.float32),
+            ),
             *rr.AnyValues.columns(
                 y_hat_m=y_hat,
                 v_hat_mps=v_hat,
@@ -370,12 +356,17 @@ def _log_interface(log, replay, name, run, outcome, end_step, scene, i) -> None:
     steps, t = run_index(run, dt, end=True)
     n = len(run.steps)
     index = step_index(steps[:n], t[:n])
-    _log_robot(log, replay, e, run, outcome, i)
-    _log_prediction(log, replay, e, name, run, scene.band_x[i])
+    _log_robot(log, replay, e, name, run, outcome, i)
+    _log_prediction(log, replay, e, name, run, scene.band_x[i], interface_color(name, i))
     log.send_columns(
-        f"risk/{e}", indexes=index, columns=rr.Scalars.columns(scalars=run.column("risk"))
+        f"risk/{e}",
+        indexes=index,
+        columns=[
+            *rr.Scalars.columns(scalars=run.column("risk")),
+            *series_style(n, interface_color(name, i), name, risk_width(replay, name)),
+        ],
     )
-    _log_decision_log(log, replay, e, name, run, outcome)
+    _log_decision_log(log, replay, e, name, run, outcome, interface_color(name, i))
     log.send_columns(
         f"outcome/{e}",
         indexes=step_index([end_step], [np.round(end_step * dt, 9)]),
@@ -384,18 +375,19 @@ def _log_interface(log, replay, name, run, outcome, end_step, scene, i) -> None:
             level=["ERROR" if outcome["collided"] else "INFO"],
         ),
     )
-    _log_assumed_ellipses(log, replay, e, name, run, index)
+    _log_assumed_ellipses(log, replay, e, name, run, index, i)
     _log_collision(log, replay, e, name, run, outcome, scene.world_ppu)
 
 
-def _log_robot(log, replay, e: str, run, outcome: dict, i: int) -> None:
+def _log_robot(log, replay, e: str, name: str, run, outcome: dict, i: int) -> None:
     """Per step: the robot's box, its dot, and the step's numbers; then where it ended."""
     steps, t = run_index(run, replay.scenario.dt, end=True)
     n = len(run.steps)
     x = np.append(run.column("robot_x"), run.steps[-1].robot_x_after)
     centres = np.column_stack([x, np.zeros(n + 1)])
     half = 0.5 * replay.scenario.collision_half_width
-    dx, dy, _ = robot_slot(replay, i)
+    dx, dy, dot = robot_slot(replay, i)
+    color = interface_color(name, i)
     for rows, values in (
         (
             slice(0, n),
@@ -410,14 +402,24 @@ def _log_robot(log, replay, e: str, run, outcome: dict, i: int) -> None:
         # the end row: no decision is taken there (the hover keeps the last step's numbers)
         (slice(n, n + 1), {"decision": ["timed out" if outcome["timed_out"] else "arrived"]}),
     ):
+        k = len(x[rows])
         log.send_columns(
             f"world/{e}/robot",
             indexes=step_index(steps[rows], t[rows]),
             columns=[
                 *rr.Boxes2D.columns(
-                    centers=centres[rows], half_sizes=np.full((len(x[rows]), 2), half)
+                    centers=centres[rows],
+                    half_sizes=np.full((k, 2), half),
+                    colors=packed(color, k),
+                    radii=np.full(k, 0.012, np.float32),
+                    draw_order=np.full(k, 6.0 + 0.1 * i, np.float32),
                 ),
-                *rr.Points2D.columns(positions=centres[rows] + np.array([dx, dy])),
+                *rr.Points2D.columns(
+                    positions=centres[rows] + np.array([dx, dy]),
+                    colors=packed(color, k),
+                    radii=np.full(k, dot, np.float32),
+                    draw_order=np.full(k, 6.5 + 0.1 * i, np.float32),
+                ),
                 *rr.AnyValues.columns(x_m=x[rows], **values),
             ],
         )
@@ -429,7 +431,7 @@ def _decision_word(step, replay) -> str:
     return "go" if step.go else "stop"
 
 
-def _log_prediction(log, replay, e: str, name: str, run, band_x: float) -> None:
+def _log_prediction(log, replay, e: str, name: str, run, band_x: float, color) -> None:
     dt = replay.scenario.dt
     steps, t = run_index(run, dt)
     n = len(steps)
@@ -444,9 +446,18 @@ def _log_prediction(log, replay, e: str, name: str, run, band_x: float) -> None:
         f"world/{e}/prediction",
         indexes=step_index(steps, t),
         columns=[
-            *rr.Points2D.columns(positions=centre),
+            *rr.Points2D.columns(
+                positions=centre,
+                colors=packed(color, n),
+                radii=np.full(n, 0.05, np.float32),
+                draw_order=np.full(n, 3.0, np.float32),
+            ),
             *rr.Boxes2D.columns(
-                centers=centre, half_sizes=np.column_stack([np.full(n, BAND_HALF_WIDTH), half])
+                centers=centre,
+                half_sizes=np.column_stack([np.full(n, BAND_HALF_WIDTH), half]),
+                colors=packed(color, n),
+                radii=np.full(n, 0.012, np.float32),
+                draw_order=np.full(n, 2.0, np.float32),
             ),
             *rr.AnyValues.columns(
                 mean_m=mean,
@@ -466,7 +477,7 @@ def _log_prediction(log, replay, e: str, name: str, run, band_x: float) -> None:
     )
 
 
-def _log_decision_log(log, replay, e: str, name: str, run, outcome: dict) -> None:
+def _log_decision_log(log, replay, e: str, name: str, run, outcome: dict, color) -> None:
     """decision/<i>: a series (1 go, 0 stop), a text line per step, and go/stop lanes."""
     commit_x = replay.scenario.commit_x
     text, level = [], []
@@ -488,17 +499,28 @@ def _log_decision_log(log, replay, e: str, name: str, run, outcome: dict) -> Non
         columns=[
             *rr.Scalars.columns(scalars=run.column("go", bool).astype(np.float64)),
             *rr.TextLog.columns(text=text, level=level),
+            *series_style(len(text), color, f"{name} go", 1.5),
         ],
     )
     steps, t = run_index(run, replay.scenario.dt, end=True)
+    states = run_states(run, outcome)
+    k = len(states)
     log.send_columns(
         f"decision/{e}",
         indexes=step_index(steps, t),
-        columns=rr.StateChange.columns(state=run_states(run, outcome)),
+        columns=[
+            *rr.StateChange.columns(state=states),
+            # the lanes' colours, on every row: go green, stop red, arrived, timed out
+            *rr.StateConfiguration.columns(
+                values=list(STATES) * k,
+                colors=np.tile([rgba32(STATE_COLORS[v]) for v in STATES], k).astype(np.uint32),
+            ).partition(np.full(k, len(STATES))),
+        ],
     )
 
 
-def _log_assumed_ellipses(log, replay, e: str, name: str, run, index) -> None:
+def _log_assumed_ellipses(log, replay, e: str, name: str, run, index, i: int) -> None:
+    color = interface_color(name, i)
     interface = replay.interfaces[name]
     cache: dict[bytes, np.ndarray] = {}  # most interfaces assume one law at every tau
     strips = []
@@ -508,10 +530,16 @@ def _log_assumed_ellipses(log, replay, e: str, name: str, run, index) -> None:
         if key not in cache:
             cache[key] = ellipse_strip(c)
         strips.append(cache[key])
+    n = len(strips)
     log.send_columns(  # one (n, k, 2) array: the SDK converts it without a Python loop
         f"errors/{e}/covariance",
         indexes=index,
-        columns=rr.LineStrips2D.columns(strips=np.stack(strips)),
+        columns=rr.LineStrips2D.columns(
+            strips=np.stack(strips),
+            colors=packed(color, n),
+            radii=np.full(n, 0.0045, np.float32),
+            draw_order=np.full(n, 4.0 + 0.1 * i, np.float32),
+        ),
     )
 
 
@@ -525,26 +553,25 @@ def _log_collision(log, replay, e: str, name: str, run, outcome: dict, ppu: floa
     log.set_time("step", sequence=first)
     log.set_time("sim_time", duration=round(first * dt, 9))
     x, y = s.robot_x_after, 0.5 * s.obstacle_y_after  # between the two boxes' centres
-    log.log(
-        f"world/{e}/collision",
-        rr.LineStrips2D(marks.cross_strips(x, y, 0.13), colors=[COLLISION], radii=0.03),
-    )
     colliders = [n for n, o in replay_outcomes(replay).items() if o["collided"]]
     text = f"collision: {name}, step {first}"
     y_text = -0.45 - 0.32 * colliders.index(name)  # stacked: one line per collider
     anchor = marks.right_of(replay.scenario.robot_start_x - 0.45, y_text, text, ppu)
-    marks.log_text(log, f"world/{e}/collision/label", [anchor], [text], [COLLISION], static=False)
-    # on the risk plot: at this step's risk, inside the zoomed range
-    log.log(f"risk/{e}/collision", rr.Scalars(min(max(s.risk, 0.0), RISK_ZOOM * replay.alpha)))
+    log.log(
+        f"world/{e}/collision",
+        rr.LineStrips2D(marks.cross_strips(x, y, 0.13), colors=[COLLISION], radii=0.03),
+        marks.Labels().add([anchor], [text], COLLISION).points(),
+    )
+    # on the risk plot: at this step's risk, kept inside the zoomed range
     log.log(
         f"risk/{e}/collision",
+        rr.Scalars(min(max(s.risk, 0.0), 0.9 * RISK_ZOOM * replay.alpha)),
         rr.SeriesPoints(
             colors=[COLLISION],
             names=[f"{name}: collision (step {first})"],
             markers=["cross"],
             marker_sizes=[8.0],
         ),
-        static=True,
     )
 
 
@@ -558,81 +585,62 @@ def _log_errors_static(log, replay, scene: TrialScene, names) -> None:
         static=True,
     )
     ex, ey = scene.errors_box
-    log.log(
-        "errors/axes",
-        rr.LineStrips2D(
-            [[[-ex, 0.0], [ex, 0.0]], [[0.0, -ey], [0.0, ey]]],
-            radii=0.003,
-            colors=[(120, 120, 120)],
-            draw_order=0.0,
-        ),
-        static=True,
-    )
     ppu = scene.errors_ppu
     xs = marks.nice_ticks(-ex, ex, 5)
     xs = xs[(xs > -ex) & (xs < ex)]
     ys = marks.nice_ticks(-ey, ey, 5)
     ys = ys[(ys > -ey) & (ys < ey)]
-    marks.log_grid(log, "errors/grid", xs, ys, (-ex, ex), (-ey, ey), radius=0.0015)
-    marks.log_axis_labels(log, "errors/grid/labels", xs=xs, ys=[], x_at=0.0, y_at=-ey, ppu=ppu)
+    # the axes through the origin over a grid at the ticks, one entity
+    strips = np.concatenate(
+        [
+            [[[-ex, 0.0], [ex, 0.0]], [[0.0, -ey], [0.0, ey]]],
+            marks.grid_strips(xs, ys, (-ex, ex), (-ey, ey)),
+        ]
+    )
+    axes = rr.LineStrips2D(
+        strips,
+        radii=[0.003] * 2 + [0.0015] * (len(strips) - 2),
+        colors=[(120, 120, 120)] * 2 + [marks.GRID] * (len(strips) - 2),
+        draw_order=0.0,
+    )
+    labels = marks.Labels().axis(xs=xs, x_at=0.0, y_at=-ey, ppu=ppu)
     # y ticks right of the e_v axis, clear of its name at the top
     ys = [float(y) for y in ys if y and y < ey - 30.0 / ppu]
-    anchors = [marks.right_of(4.0 / ppu, y, marks.tick_text(y), ppu) for y in ys]
-    anchors += [
-        marks.left_of(ex, 10.0 / ppu, "e_p [m]", ppu),
-        marks.right_of(4.0 / ppu, ey - 8.0 / ppu, "e_v [m/s]", ppu),
-    ]
-    texts = [marks.tick_text(y) for y in ys] + ["e_p [m]", "e_v [m/s]"]
-    marks.log_text(log, "errors/grid/names", anchors, texts, colors=[(150, 150, 150)])
+    labels.add(
+        [marks.right_of(4.0 / ppu, y, marks.tick_text(y), ppu) for y in ys],
+        [marks.tick_text(y) for y in ys],
+        marks.AXIS_TEXT,
+    )
+    labels.add(
+        [
+            marks.left_of(ex, 10.0 / ppu, "e_p [m]", ppu),
+            marks.right_of(4.0 / ppu, ey - 8.0 / ppu, "e_v [m/s]", ppu),
+        ],
+        ["e_p [m]", "e_v [m/s]"],
+        marks.AXIS_TEXT,
+    )
+    log.log("errors/axes", axes, labels.points(draw_order=20.0), static=True)
     entries = [(f"true law (rho {law.rho:+.2f})", TRUTH)]
     entries += [(name, interface_color(name, i)) for i, name in enumerate(names)]
-    x0 = scene.errors_x[0]
     widest = max(marks.text_width(text, ppu) for text, _ in entries)
-    marks.log_legend(log, "errors/legend", entries, x0 + 0.5 * widest + 8.0 / ppu, ey, ppu)
-    log.log(
-        "errors/sample",
-        rr.Points2D.from_fields(colors=[TRUTH], radii=0.022, draw_order=6.0),
-        static=True,
-    )
-    log.log(
-        "errors/history",
-        rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=0.008, draw_order=5.0),
-        static=True,
-    )
-    for i, name in enumerate(names):
-        log.log(
-            f"errors/{entity_name(name)}/covariance",
-            rr.LineStrips2D.from_fields(
-                colors=[interface_color(name, i)], radii=0.0045, draw_order=4.0 + 0.1 * i
-            ),
-            static=True,
-        )
+    legend = marks.Labels().legend(entries, scene.errors_x[0] + 0.5 * widest + 8.0 / ppu, ey, ppu)
+    log.log("errors/legend", legend.points(), static=True)
 
 
-def _log_series_styles(log, replay, names) -> None:
-    """Names, colours and widths of the risk series and the decision series."""
-    log.log(
-        "risk/alpha",
-        rr.SeriesLines(colors=[ALPHA], names=[f"alpha = {replay.alpha:g}"], widths=1.5),
-        static=True,
+def series_style(n: int, color, name: str, width: float) -> list:
+    """SeriesLines colour, name and width on each of n rows (no separate style chunk)."""
+    return list(
+        rr.SeriesLines.columns(
+            colors=packed(color, n), names=[name] * n, widths=np.full(n, width, np.float32)
+        )
     )
-    # widest first: where risks coincide, each thinner line shows on a wider one
-    # the view draws series in entity-path order: the first in that order is the widest
-    order = sorted(names, key=entity_name)
-    widths = dict(zip(order, np.linspace(5.0, 1.5, max(len(names), 2)), strict=False))
-    for i, name in enumerate(names):
-        e, color = entity_name(name), interface_color(name, i)
-        log.log(
-            f"risk/{e}",
-            rr.SeriesLines(colors=[color], names=[name], widths=float(widths[name])),
-            static=True,
-        )
-        log.log(
-            f"decision/{e}",
-            rr.SeriesLines(colors=[color], names=[f"{name} go"], widths=1.5),
-            rr.StateConfiguration(
-                values=list(STATES),
-                colors=np.array([rgba32(STATE_COLORS[v]) for v in STATES], dtype=np.uint32),
-            ),
-            static=True,
-        )
+
+
+def risk_width(replay, name: str) -> float:
+    """Line width of an interface's risk: where risks coincide, each line shows on a wider.
+
+    The view draws series in entity-path order, so the first in that order is the widest.
+    """
+    order = sorted(replay.runs, key=entity_name)
+    widths = np.linspace(5.0, 1.5, max(len(order), 2))
+    return float(widths[order.index(name)])

@@ -16,7 +16,7 @@ import numpy as np
 import rerun as rr
 
 from viz.recordings import marks
-from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, TEXT, interface_color
+from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, interface_color, packed
 from viz.recordings.rerun_io import entity_name, step_index
 from viz.recordings.trial_scene import LANE_LABEL_PX, TrialScene
 
@@ -72,10 +72,14 @@ def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
         o = outcomes[name]
         if o["collided"] and 0 <= o["first_collision_step"] < len(run.steps):
             crosses += marks.cross_strips(o["first_collision_step"] + 0.5, y, 0.45 * scene.lane_bar)
-    marks.log_text(log, "decisions/labels", anchors, labels, colors=label_colors)
+    log.log(
+        "decisions/labels", marks.Labels().add(anchors, labels, label_colors).points(), static=True
+    )
     if crosses:
         # red on a dark outline: it shows on a red (stop) cell as on a green one
-        outline = rr.LineStrips2D(crosses, radii=0.2 * scene.lane_bar, colors=[(10, 10, 10)])
+        outline = rr.LineStrips2D(
+            crosses, radii=0.2 * scene.lane_bar, colors=[(10, 10, 10)], draw_order=2.0
+        )
         log.log("decisions/collisions", outline, static=True)
         log.log(
             "decisions/collisions/cross",
@@ -101,59 +105,43 @@ def _lane_summary(outcome: dict) -> str:
 
 
 def _log_axis(log, replay, scene: TrialScene) -> None:
+    """Gridlines and labels every few steps, and the key on one line under them."""
     ppu = scene.chart_ppu
-    n_lanes = len(replay.runs)
-    bottom = -n_lanes * scene.lane_pitch
+    bottom = -len(replay.runs) * scene.lane_pitch
     longest = max(len(run.steps) for run in replay.runs.values())
     ticks = marks.nice_ticks(0, longest, 7)
     ticks = ticks[ticks <= longest]
-    marks.log_grid(
-        log, "decisions/axis", ticks + 0.5, [], scene.chart_x, (bottom, 0.0), radius=0.03
+    labels = marks.Labels().add(
+        [[float(k) + 0.5, bottom] for k in ticks], [f"{int(k)}" for k in ticks], marks.AXIS_TEXT
     )
-    marks.log_text(
-        log,
-        "decisions/axis/steps",
-        [[float(k) + 0.5, bottom] for k in ticks],
-        [f"{int(k)}" for k in ticks],
-        colors=[(150, 150, 150)],
-    )
-    # the key, on one line under the step labels
     entries = [(state, STATE_COLORS[state]) for state in STATES] + [("x collision", COLLISION)]
     x = scene.chart_x[0]
-    anchors = []
-    for text, _ in entries:
-        anchors.append(marks.right_of(x, bottom - 38.0 / ppu, text, ppu))
+    for text, color in entries:
+        labels.add([marks.right_of(x, bottom - 38.0 / ppu, text, ppu)], [text], color)
         x += marks.text_width(text, ppu) + 18.0 / ppu
-    step_text = "step"
-    anchors.append(marks.left_of(scene.chart_x[1], bottom - 38.0 / ppu, step_text, ppu))
-    entries.append((step_text, TEXT))
-    marks.log_text(
-        log,
-        "decisions/legend",
-        anchors,
-        [text for text, _ in entries],
-        colors=[color for _, color in entries],
-    )
+    labels.add([marks.left_of(scene.chart_x[1], bottom - 38.0 / ppu, "step", ppu)], ["step"])
+    gridlines = marks.grid(ticks + 0.5, [], scene.chart_x, (bottom, 0.0), radius=0.03)
+    log.log("decisions/axis", gridlines, labels.points(), static=True)
 
 
 def _log_cursor(log, replay, scene: TrialScene) -> None:
-    """A vertical line over the lanes at the current step (one row per step)."""
+    """A line over each lane's bar at the current step (one row per step), clear of labels."""
     dt = replay.scenario.dt
     longest = max(len(run.steps) for run in replay.runs.values())
     steps = np.arange(longest + 1)
-    bottom = -len(replay.runs) * scene.lane_pitch
-    x = steps + 0.5
-    strips = np.stack(
-        [np.column_stack([x, np.zeros_like(x)]), np.column_stack([x, np.full_like(x, bottom)])],
-        axis=1,
-    )
+    half = 0.5 * scene.lane_bar + 2.0 / scene.chart_ppu
+    centres = [lane_geometry(scene, i)[1] for i in range(len(replay.runs))]
+    strips = np.array([[[k + 0.5, y - half], [k + 0.5, y + half]] for k in steps for y in centres])
+    k = len(steps)
     log.send_columns(
         "decisions/cursor",
         indexes=step_index(steps, np.round(steps * dt, 9)),
-        columns=rr.LineStrips2D.columns(strips=strips),
-    )
-    log.log(
-        "decisions/cursor",
-        rr.LineStrips2D.from_fields(colors=[(235, 235, 235)], radii=0.08, draw_order=5.0),
-        static=True,
+        columns=[
+            *rr.LineStrips2D.columns(strips=strips).partition(np.full(k, len(centres))),
+            *rr.LineStrips2D.columns(
+                colors=packed((235, 235, 235), k),
+                radii=np.full(k, 0.08, np.float32),
+                draw_order=np.full(k, 5.0, np.float32),
+            ),
+        ],
     )

@@ -136,7 +136,7 @@ def _errors_bounds(replay, names) -> dict:
 def _chart_bounds(replay, names) -> dict:
     longest = max(len(run.steps) for run in replay.runs.values())
     px = right_view_px()
-    x_range = (-0.5, longest + 1.5)
+    x_range = (-0.5, longest + 2.5)
     ppu = px[0] / (x_range[1] - x_range[0])
     pitch = (LANE_BAR_PX + LANE_LABEL_PX + LANE_GAP_PX) / ppu
     bar = LANE_BAR_PX / ppu
