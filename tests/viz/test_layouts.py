@@ -216,10 +216,12 @@ def test_decision_lanes_follow_the_worlds_and_name_interfaces(tmp_path):
     replay = replay_trial(TrialConfig(index=INDEX, rho=0.9, interfaces=tuple(names)))
     path = tmp_path / "t.rrd"
     record_trial(path, replay)
-    labels = [str(x) for x in RecordingData(path).static("/decisions/labels", "Points2D:labels")]
+    labels = [str(x) for x in RecordingData(path).static("/decisions/axis", "Points2D:labels")]
+    labels = [label for label in labels if ": " in label]  # the lanes' titles
     assert [label.split(":")[0] for label in labels] == ["robust", "budget", "independence"]
     assert labels[1].startswith("budget:0.5: ")  # the registry name, not budget_0.5
-    assert {f"/decisions/lanes/{entity_name(n)}" for n in names} <= RecordingData(path).entities
+    hover = RecordingData(path).static("/decisions/lanes", "interface")
+    assert list(dict.fromkeys(str(n) for n in hover)) == names
 
 
 def test_batch_figure_hover_values_match_the_rows(batches):

@@ -222,7 +222,8 @@ def _key(study: ClosedLoopStudy):
     skipped = [CLOSEDLOOP_STATS[stat] for stat in CLOSEDLOOP_STATS if stat not in study.drawn]
     other = "alpha" if x == "rho" else "rho"
     lines = [
-        f"#### Closed loop, {trials} matched trials per condition",
+        f"#### {'Threshold study: closed loop' if x == 'alpha' else 'Closed loop'}, {trials}"
+        " matched trials per condition",
         "",
         f"Each figure: a statistic against **{x}** (ticks at the values run), one line per",
         f"interface, at one {other} per tab. Bars: \u00b11 Monte Carlo standard error.",

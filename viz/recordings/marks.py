@@ -166,31 +166,22 @@ def emptiest_corner(xs, ys, x_range, y_range, width: float = 0.3, height: float 
     return min(counts, key=lambda corner: (counts[corner], list(counts).index(corner)))
 
 
-def log_cells(
-    log, entity: str, colors, x_range, y_range, *, draw_order: float, index=None, extra=()
-):
-    """A row of filled cells, each an RGB(A) colour, spanning x_range x y_range.
+def hatch(x_range, y_range, ppu: float, line_px: float = 3.0) -> tuple[np.ndarray, float]:
+    """(strips, radius) of lines that fill the rectangle x_range x y_range.
 
-    2D views fill no shape; an image stretched over the rectangle is filled and crisp.
-    With `index` (time columns of `step_index`) the stretching transform is logged at
-    every one of those times rather than statically: `rerun rrd split` drops static
-    transforms. `extra` archetypes (hover values) are logged with the image.
+    2D views fill no shape; lines a few pixels thick, side by side and overlapping, do (an
+    opaque colour: a translucent one would show the overlaps). Lines end in round caps of
+    their radius: they start and stop that far inside the rectangle, whose corners come out
+    slightly round; the outer lines reach a little past its top and bottom. Filling with an
+    image instead would take a transform, which `rerun rrd split` drops when static.
     """
-    rgba = np.array([tuple(c) + (255,) * (4 - len(c)) for c in colors], dtype=np.uint8)
-    image = np.repeat(rgba[None, :, :], 2, axis=0)  # two rows: no axis of length 1
     (x0, x1), (y0, y1) = x_range, y_range
-    translation, scale = [x0, y0, 0.0], [(x1 - x0) / len(rgba), (y1 - y0) / 2.0, 1.0]
-    picture = rr.Image(image, color_model="RGBA", draw_order=draw_order)
-    if index is None:
-        stretch = rr.Transform3D(translation=translation, scale=scale)
-        log.log(entity, picture, stretch, *extra, static=True)
-        return
-    log.log(entity, picture, *extra, static=True)
-    n = len(index[0].as_arrow_array())
-    log.send_columns(
-        entity,
-        indexes=index,
-        columns=rr.Transform3D.columns(
-            translation=np.tile(translation, (n, 1)), scale=np.tile(scale, (n, 1))
-        ),
-    )
+    k = max(1, int(np.ceil((y1 - y0) * ppu / line_px)))
+    pitch = (y1 - y0) / k
+    ys = y0 + pitch * (0.5 + np.arange(k))
+    radius = 0.5 * pitch * (1.4 if k > 1 else 1.0)  # overlapping: no seams between lines
+    inset = min(radius, 0.5 * (x1 - x0))
+    strips = np.zeros((k, 2, 2))
+    strips[:, 0, 0], strips[:, 1, 0] = x0 + inset, x1 - inset
+    strips[:, :, 1] = ys[:, None]
+    return strips, radius

@@ -3,7 +3,7 @@
 Two families that never share a hue: the *interfaces* (violet, magenta, blues, cyan) and
 the *states and events* (go green, stop red, collision red with a cross, timed-out orange,
 arrived grey). Truth is white, the obstacle's estimate yellow, the conflict zone a neutral
-translucent grey, so that no interface can be read as go, stop, a collision or an error.
+dark grey, so that no interface can be read as go, stop, a collision or an error.
 The viewer's background is dark: every colour is bright enough to read on it (the figures
 of `viz.figures.paper`, made for white paper, use their own palette).
 """
@@ -42,7 +42,7 @@ COLLISION: RGB = (255, 45, 45)
 
 TRUTH: RGB = (240, 240, 240)  # the true obstacle and the true error law
 ESTIMATE: RGB = (255, 225, 80)  # what the estimators publish
-ZONE = (200, 200, 200, 45)  # conflict zone fill (RGBA)
+ZONE = (62, 62, 62)  # conflict zone fill (opaque: see marks.hatch)
 ZONE_EDGE: RGB = (200, 200, 200)
 ALPHA: RGB = (200, 200, 200)  # the risk threshold and other references
 TEXT: RGB = (200, 200, 200)

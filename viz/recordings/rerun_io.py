@@ -145,8 +145,8 @@ class ChunkLog:
         columns = []
         for b in batches:
             values = b.as_arrow_array()
-            offsets = pa.array([0, len(values)], type=pa.int32())
-            columns.append((b.component_descriptor(), pa.ListArray.from_arrays(offsets, values)))
+            one_row = pa.ListArray.from_arrays(_one_row_offsets(len(values)), values)
+            columns.append((b.component_descriptor(), one_row))
         indexes = [] if static else list(self._time.values())
         self._add(entity, indexes, columns, 1)
 
@@ -192,6 +192,11 @@ class ChunkLog:
 
 
 _TUID = pa.binary(16)
+
+
+@functools.cache
+def _one_row_offsets(n: int) -> pa.Array:
+    return pa.array([0, n], type=pa.int32())
 
 
 def _ascending(times: pa.Array) -> bool:

@@ -2,7 +2,8 @@
 
 Entities (SPEC section 8 first; <i> is the interface name with ':' written as '_'):
 
-    world/zone                  conflict zone at the crossing (static; world/zone/fill: its fill)
+    world/zone                  conflict zone at the crossing: outline, fill, label, and the
+                                same |y| <= r beside the prediction bands (static)
     world/obstacle              true obstacle box, per step (hover: y, v)
     world/obstacle/estimate     published position y_hat and velocity v_hat (arrow: 1 s)
     world/<i>/robot             the robot driven by interface <i> (hover: x, decision, risk,
@@ -20,11 +21,13 @@ Entities (SPEC section 8 first; <i> is the interface name with ':' written as '_
     errors/<i>/covariance       95% ellipse of the joint law <i> assumes at this step's tau
     errors/sample               this step's error sample (e_p, e_v)
 
-and beside them: world/lanes (lanes, goal), world/grid (1 m grid, ticks), world/legend,
-world/conflict_range (|y| <= r beside the bands), world/<i>/collision (a cross where the
-boxes first overlapped, from that step on), outcome/<i> (TextLog at the end), errors/axes,
-errors/grid, errors/legend, errors/history (every sample so far), decisions/... (the
-decision chart, viz.recordings.trial_decisions) and key (the description panel).
+and beside them: world/lanes (lanes, start, goal), world/grid (1 m grid, tick labels, the
+legend), world/<i>/collision (a cross
+where the boxes first overlapped, and its label, from that step on), outcome/<i> (TextLog
+at the end), errors/axes (axes, grid, ticks, the legend), errors/history (every sample
+so far), decisions/... (the decision chart, viz.recordings.trial_decisions), key and
+key_plots (the description panel). Styles (colours, widths, draw order) are logged on the
+rows themselves rather than as static chunks: fewer chunks, a faster file.
 
 Rows are per step on the `step` (sequence) and `sim_time` (duration) timelines, positions at
 the start of the step, as in the step table of `composim trial`; one more row, at step n
@@ -139,7 +142,7 @@ def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
     steps, t = run_index(longest, dt, end=True)
     for parent in ("world", "errors", "decisions"):
         log.send_columns(parent, *flip_y_columns(steps, t))
-    _log_world_static(log, replay, scene, names, step_index(steps, t))
+    _log_world_static(log, replay, scene, names)
     _log_errors_static(log, replay, scene, names)
     _log_obstacle(log, replay, longest)
     index = step_index(steps[:n], t[:n])
@@ -240,29 +243,29 @@ def robot_slot(replay, i: int) -> tuple[float, float, float]:
     return dx, dy, 0.36 * pitch
 
 
-def _log_world_static(log, replay, scene: TrialScene, names, index) -> None:
+def _log_world_static(log, replay, scene: TrialScene, names) -> None:
     scenario, r = replay.scenario, replay.radius
     w, ppu = scenario.collision_half_width, scene.world_ppu
     x0, x1 = scene.band_x[0] - 0.16, scene.band_x[-1] + 0.16
     zone = rr.Boxes2D(
         centers=[[0.0, 0.0]], half_sizes=[[w, r]], colors=[ZONE_EDGE], radii=0.01, draw_order=1.0
     )
-    label = marks.Labels().add(
-        [marks.right_of(x1, r + 0.12, "conflict zone", ppu)], ["conflict zone"]
+    # the zone's fill, and the same |y| <= r beside the prediction bands
+    fill, radius = marks.hatch((-w, w), (-r, r), ppu)
+    beside, _ = marks.hatch((x0, x1), (-r, r), ppu)
+    fill = rr.LineStrips2D(
+        np.concatenate([fill, beside]), radii=radius, colors=[ZONE], draw_order=-5.0
     )
-    log.log("world/zone", zone, label.points(), static=True)
-    marks.log_cells(log, "world/zone/fill", [ZONE], (-w, w), (-r, r), draw_order=-5.0, index=index)
-    marks.log_cells(
-        log, "world/conflict_range", [ZONE], (x0, x1), (-r, r), draw_order=-5.0, index=index
-    )
+    text = "conflict zone"
+    label = marks.Labels().add([marks.right_of(x1, r + 0.12, text, ppu)], [text])
+    log.log("world/zone", zone, fill, label.points(), static=True)
     _log_lanes(log, replay, scene)
-    _log_world_grid(log, scene)
     entries = [(name, interface_color(name, i)) for i, name in enumerate(names)]
     entries += [("obstacle (truth)", TRUTH), ("its estimate", ESTIMATE)]
     widest = max(marks.text_width(text, ppu) for text, _ in entries)
     x_legend = scene.world_x[0] + 0.6 + 0.5 * widest
     legend = marks.Labels().legend(entries, x_legend, scene.world_y[1] - 0.15, ppu)
-    log.log("world/legend", legend.points(), static=True)
+    _log_world_grid(log, scene, legend)
 
 
 def _log_lanes(log, replay, scene: TrialScene) -> None:
@@ -282,12 +285,13 @@ def _log_lanes(log, replay, scene: TrialScene) -> None:
     log.log("world/lanes", lanes, labels.points(), static=True)
 
 
-def _log_world_grid(log, scene: TrialScene) -> None:
+def _log_world_grid(log, scene: TrialScene, labels: marks.Labels) -> None:
+    """The 1 m grid, its tick labels and axis names, and the legend (`labels`), one entity."""
     (x0, x1), (y0, y1) = scene.world_x, scene.world_y
     ppu = scene.world_ppu
     xs = np.arange(np.ceil(x0), np.floor(x1) + 1)
     ys = np.arange(np.ceil(y0 + 0.7), np.floor(y1 - 0.2) + 1)
-    labels = marks.Labels().axis(xs=xs, ys=ys, x_at=x0 + 0.4, y_at=y0 + 0.3, ppu=ppu)
+    labels.axis(xs=xs, ys=ys, x_at=x0 + 0.4, y_at=y0 + 0.3, ppu=ppu)
     names_at = [
         marks.centred_on(x1 - 0.3, y0 + 0.55, ppu),
         marks.centred_on(x0 + 0.3, y1 - 0.3 - marks.legend_height(0, ppu), ppu),
@@ -619,12 +623,11 @@ def _log_errors_static(log, replay, scene: TrialScene, names) -> None:
         ["e_p [m]", "e_v [m/s]"],
         marks.AXIS_TEXT,
     )
-    log.log("errors/axes", axes, labels.points(draw_order=20.0), static=True)
     entries = [(f"true law (rho {law.rho:+.2f})", TRUTH)]
     entries += [(name, interface_color(name, i)) for i, name in enumerate(names)]
     widest = max(marks.text_width(text, ppu) for text, _ in entries)
-    legend = marks.Labels().legend(entries, scene.errors_x[0] + 0.5 * widest + 8.0 / ppu, ey, ppu)
-    log.log("errors/legend", legend.points(), static=True)
+    labels.legend(entries, scene.errors_x[0] + 0.5 * widest + 8.0 / ppu, ey, ppu)
+    log.log("errors/axes", axes, labels.points(draw_order=20.0), static=True)
 
 
 def series_style(n: int, color, name: str, width: float) -> list:

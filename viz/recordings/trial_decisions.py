@@ -6,8 +6,10 @@ interface's registry name (budget:0.5) and its outcome, and a lane holds every s
 run (units: one step per unit along x), the final state (arrived / timed out) and a cross
 at the step whose move collided. A cursor (decisions/cursor) follows the time cursor.
 
-Entities: decisions/lanes/<i> (one cell per step; hover: the interface and its counts),
-decisions/labels, decisions/axis, decisions/collisions, decisions/cursor, decisions/legend.
+Entities: decisions/lanes (each run of one state as a few lines side by side; hover: the
+interface, the state and its first and last step),
+decisions/axis (gridlines, step labels, the key, the lanes' titles),
+decisions/collisions[/cross], decisions/cursor.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import rerun as rr
 
 from viz.recordings import marks
 from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, interface_color, packed
-from viz.recordings.rerun_io import entity_name, step_index
+from viz.recordings.rerun_io import step_index
 from viz.recordings.trial_scene import LANE_LABEL_PX, TrialScene
 
 
@@ -46,34 +48,37 @@ def _segments(states: list[str]) -> list[tuple[int, int, str]]:
 def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
     """Every entity of the decision chart."""
     ppu = scene.chart_ppu
-    anchors, labels, label_colors, crosses = [], [], [], []
+    strips, colors, hover = (
+        [],
+        [],
+        {"interface": [], "state": [], "first_step": [], "last_step": []},
+    )
+    labels, crosses = marks.Labels(), []
     for i, (name, run) in enumerate(replay.runs.items()):
         top, y = lane_geometry(scene, i)
-        states = run_states(run, outcomes[name])
-        hover = rr.AnyValues(
-            interface=name,
-            go_steps=int(sum(s.go for s in run.steps)),
-            stop_steps=int(outcomes[name]["stop_steps"]),
-            end=states[-1],
+        rows, radius = marks.hatch(
+            (0.0, 1.0), (y - 0.5 * scene.lane_bar, y + 0.5 * scene.lane_bar), ppu
         )
-        marks.log_cells(
-            log,
-            f"decisions/lanes/{entity_name(name)}",
-            [STATE_COLORS[state] for state in states],
-            (0.0, float(len(states))),
-            (y - 0.5 * scene.lane_bar, y + 0.5 * scene.lane_bar),
-            draw_order=1.0,
-            extra=[hover],
-        )
+        for first, last, state in _segments(run_states(run, outcomes[name])):
+            # a run's lines, from its first step's cell to its last's (radius: round caps)
+            for row in rows:
+                strips.append([[first + radius, row[0][1]], [last + 1 - radius, row[0][1]]])
+                colors.append(STATE_COLORS[state])
+                hover["interface"].append(name)
+                hover["state"].append(state)
+                hover["first_step"].append(first)
+                hover["last_step"].append(last)
         text = f"{name}: {_lane_summary(outcomes[name])}"
-        anchors.append(marks.right_of(scene.chart_x[0], top - 0.5 * LANE_LABEL_PX / ppu, text, ppu))
-        labels.append(text)
-        label_colors.append(interface_color(name, i))
+        anchor = marks.right_of(scene.chart_x[0], top - 0.5 * LANE_LABEL_PX / ppu, text, ppu)
+        labels.add([anchor], [text], interface_color(name, i))
         o = outcomes[name]
         if o["collided"] and 0 <= o["first_collision_step"] < len(run.steps):
             crosses += marks.cross_strips(o["first_collision_step"] + 0.5, y, 0.45 * scene.lane_bar)
     log.log(
-        "decisions/labels", marks.Labels().add(anchors, labels, label_colors).points(), static=True
+        "decisions/lanes",
+        rr.LineStrips2D(np.array(strips), radii=radius, colors=colors, draw_order=1.0),
+        rr.AnyValues(**hover),
+        static=True,
     )
     if crosses:
         # red on a dark outline: it shows on a red (stop) cell as on a green one
@@ -88,7 +93,7 @@ def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
             ),
             static=True,
         )
-    _log_axis(log, replay, scene)
+    _log_axis(log, replay, scene, labels)
     _log_cursor(log, replay, scene)
 
 
@@ -104,14 +109,15 @@ def _lane_summary(outcome: dict) -> str:
     return f"{head}, {outcome['stop_steps']} stop steps, {end}"
 
 
-def _log_axis(log, replay, scene: TrialScene) -> None:
-    """Gridlines and labels every few steps, and the key on one line under them."""
+def _log_axis(log, replay, scene: TrialScene, labels: marks.Labels) -> None:
+    """Gridlines and labels every few steps, the key on one line under them, and the lanes'
+    titles (`labels`), one entity."""
     ppu = scene.chart_ppu
     bottom = -len(replay.runs) * scene.lane_pitch
     longest = max(len(run.steps) for run in replay.runs.values())
     ticks = marks.nice_ticks(0, longest, 7)
     ticks = ticks[ticks <= longest]
-    labels = marks.Labels().add(
+    labels.add(
         [[float(k) + 0.5, bottom] for k in ticks], [f"{int(k)}" for k in ticks], marks.AXIS_TEXT
     )
     entries = [(state, STATE_COLORS[state]) for state in STATES] + [("x collision", COLLISION)]

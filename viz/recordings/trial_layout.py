@@ -1,7 +1,7 @@
 """The default layout of a trial recording and the key (description panel) it shows.
 
     +-----------+----------------------+----------------------------------+
-    |           | error plane          | key | key: plots | log | lanes   |
+    |           | error plane          | key | key: plots | decision log  |
     |  world    +----------------------+----------------------------------+
     |  (tall)   | risk: zoom | full    | decision chart                   |
     +-----------+----------------------+----------------------------------+
@@ -76,7 +76,7 @@ def trial_blueprint(replay, scene: TrialScene, outcomes: dict) -> rrb.Blueprint:
         rrb.TextDocumentView(origin="/key_plots", name="key: plots"),
     ]
     right = rrb.Vertical(
-        rrb.Horizontal(errors, rrb.Tabs(*keys, _log_view(), _lanes_view(), active_tab=0)),
+        rrb.Horizontal(errors, rrb.Tabs(*keys, _log_view(), active_tab=0)),
         rrb.Horizontal(rrb.Tabs(*risk, active_tab=0), decisions),
     )
     return rrb.Blueprint(
@@ -125,10 +125,6 @@ def _log_view() -> rrb.TextLogView:
     )
 
 
-def _lanes_view() -> rrb.StateTimelineView:
-    return rrb.StateTimelineView(origin="/decision", name="state lanes")
-
-
 def key_markdown(replay) -> str:
     """The key's first tab: the trial, the world and the colours."""
     colours = ", ".join(f"{n} {_colour_word(n)}" for n in replay.runs)
@@ -170,7 +166,7 @@ whose move collided.
 
 **Decisions**: a lane per interface, in the worlds' order: green go, red stop, grey
 arrived, orange timed out, a cross the collision; the white line is the time cursor.
-The decision log has a line per step; the state lanes are Rerun's own view of the same.
+The decision log has a line per step.
 """
 
 
