@@ -14,6 +14,7 @@ EXAMPLE_REGIMES = {"clear": 0.1, "rain": 0.8}  # regime -> error correlation rho
 EXAMPLE_EPISODES = ("clear", "clear", "rain", "clear", "rain", "clear") * 2
 EXAMPLE_EPISODE_ROWS = 500  # rows per episode [rows]
 EXAMPLE_DT = 0.1  # time between synchronised samples [s]
+EXAMPLE_HEADER = "t_s,regime,p,v,p_hat,v_hat,e_p,e_v,sigma_p,sigma_v"  # its first line
 
 
 def example_log_text(seed: int = DEFAULT_SEED) -> str:
@@ -28,7 +29,7 @@ def example_log_text(seed: int = DEFAULT_SEED) -> str:
     """
     rng = generator(seed, Stream.AUDIT_EXAMPLE)
     m = EXAMPLE_EPISODE_ROWS
-    lines = ["t_s,regime,p,v,p_hat,v_hat,e_p,e_v,sigma_p,sigma_v"]
+    lines = [EXAMPLE_HEADER]
     for episode, regime in enumerate(EXAMPLE_EPISODES):
         rho = EXAMPLE_REGIMES[regime]
         scale = 1.5 if regime == "rain" else 1.0
@@ -50,15 +51,26 @@ def example_log_text(seed: int = DEFAULT_SEED) -> str:
 
 
 def write_example_log(path: Path, seed: int = DEFAULT_SEED, force: bool = False) -> Path:
-    """Write `example_log_text(seed)` to `path` atomically (refusing to overwrite)."""
-    from sim.io.rundir import atomic_write_text, check_new_output
+    """Write `example_log_text(seed)` to `path` atomically.
+
+    An existing file is replaced only with `force` and only if it is an example log (its
+    header) or empty; never a link, a directory, a device or a FIFO.
+
+    Raises:
+        UsageError: one line; `path` is left as it was.
+    """
+    from sim.io.ownership import check_output_file
+    from sim.io.rundir import atomic_write_text
 
     path = Path(path)
-    if path.is_dir():
-        raise UsageError(f"--example: '{path}' is a directory, not a file")
-    check_new_output(path, force, "example log")
+    signature = (EXAMPLE_HEADER + "\n").encode("ascii")
+    check_output_file(
+        path, force=force, what="example log", option="--example", signature=signature
+    )
     try:
         atomic_write_text(path, example_log_text(seed))
+    except UsageError:
+        raise
     except OSError as exc:
         raise UsageError(f"--example: cannot write '{path}' ({exc.strerror})") from None
     return path

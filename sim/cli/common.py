@@ -41,16 +41,23 @@ def emit(args, document: dict, columns: list[Column]) -> None:
         sys.stdout.write(to_table(document["rows"], columns))
 
 
+RERUN_SIGNATURE = b"RRF2"  # the first bytes of every Rerun recording file
+
+
 def rrd_path(args) -> Path | None:
-    """The checked --rrd path (refused before any work), or None."""
+    """The checked --rrd path (refused before any work), or None.
+
+    With --force an existing recording is replaced; never a link, a device, a FIFO, or a
+    file that is not a Rerun recording (`sim.io.ownership.check_output_file`).
+    """
     if getattr(args, "rrd", None) is None:
         return None
-    from sim.io.rundir import check_new_output
+    from sim.io.ownership import check_output_file
 
     path = Path(args.rrd)
-    if path.is_dir():
-        raise UsageError(f"--rrd: '{path}' is a directory, not a file")
-    check_new_output(path, args.force, "recording")
+    check_output_file(
+        path, force=args.force, what="recording", option="--rrd", signature=RERUN_SIGNATURE
+    )
     check_writable_place("--rrd", path)
     return path
 

@@ -1,25 +1,61 @@
 """The run directory: resolved config, manifest, summaries, per-trial table, figures.
 
-Every file is written under a temporary name and renamed into place. The manifest says
-`"status": "incomplete"` from the moment the directory exists until the last file is in
-place, so an interrupted run never looks complete.
+Every file is written under a temporary name and renamed into place, and never over a
+link, a device or a FIFO. The manifest says `"status": "incomplete"` from the moment the
+directory exists until the last file is in place, so an interrupted run never looks
+complete; while the run is incomplete it lists each file before the file is written, so
+that `--force` can tell composim's files from anyone else's (`sim.io.ownership`). One
+process writes a run directory at a time (`sim.io.lock`). A full disk, a quota or a
+read-only file system is reported in one line naming the file (`OutputError`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import hashlib
 import json
 import os
-import shutil
 import sys
 import tempfile
 from pathlib import Path
 
 from sim.errors import UsageError
+from sim.io.lock import LOCK, RunLock
+from sim.io.ownership import (
+    MANIFEST,
+    check_regular_target,
+    plan_replacement,
+    read_manifest,
+    remove,
+)
 
-MANIFEST = "manifest.json"
+# Errors of the place written to, not of composim: reported in one line naming the file.
+FULL_OR_READ_ONLY = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
+
+
+class OutputError(UsageError):
+    """A file could not be written: the disk is full, a quota is reached, or read-only."""
+
+
+def output_error(path: Path, exc: BaseException) -> OutputError | None:
+    """The one-line error for a write that failed on a full or read-only disk, else None.
+
+    Args:
+        path: The file being written.
+        exc: What the write raised (an OSError, or pyarrow's OSError without an errno).
+    """
+    code = getattr(exc, "errno", None)
+    if code is None and isinstance(exc, OSError):  # pyarrow: the errno only in the text
+        text = str(exc)
+        code = next((c for c in FULL_OR_READ_ONLY if os.strerror(c) in text), None)
+    if code not in FULL_OR_READ_ONLY:
+        return None
+    return OutputError(
+        f"cannot write '{path}': {os.strerror(code)}; no partial file is left (a run "
+        "directory stays marked incomplete): make room, then run again"
+    )
 
 
 def _file_mode() -> int:
@@ -29,26 +65,45 @@ def _file_mode() -> int:
     return 0o666 & ~umask
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file in the same directory and a rename."""
+def atomic_write_bytes(path: Path, data: bytes, *, sync: bool = True) -> None:
+    """Write `data` to `path` through a temporary file in the same directory and a rename.
+
+    Args:
+        path: The target: absent or a regular file (never a link, a device or a FIFO).
+        data: The file's bytes.
+        sync: fsync before the rename (off only for files rewritten moments later).
+
+    Raises:
+        UsageError: the target is not a regular file.
+        OutputError: the disk is full or read-only; the target is left as it was.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        check_regular_target(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:
+        raise output_error(path, exc) or exc from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                os.fsync(f.fileno())
         os.chmod(tmp, _file_mode())  # mkstemp creates 0600; results are for everyone to read
+        check_regular_target(path)  # again: a link or FIFO made meanwhile is not replaced
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        failure = output_error(path, exc)
+        if failure is not None:
+            raise failure from None
         raise
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_text(path: Path, text: str, *, sync: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), sync=sync)
 
 
 def _toml_value(value) -> str:
@@ -128,35 +183,55 @@ def member_path(root: Path, name: str) -> Path:
 
 
 def check_new_output(path: Path, force: bool, what: str = "run directory") -> None:
-    """Refuse to overwrite an existing output unless --force is given."""
-    if path.exists() and not force:
+    """Refuse to overwrite an existing output (a dangling link included) unless --force."""
+    if os.path.lexists(path) and not force:
         raise UsageError(f"{what} '{path}' already exists (use --force to replace it)")
 
 
-class RunDirectory:
-    """A run directory being written; `finish()` marks it complete."""
+def lock_existing_run(path: Path, option: str = "--resume") -> RunLock:
+    """The lock of an existing run directory that a command writes into again (--resume).
 
-    def __init__(self, path: Path, *, command: str, config: dict, force: bool = False):
+    Raises:
+        UsageError: the directory is not a composim run, or another process writes it.
+    """
+    if read_manifest(path) is None:  # no lock file is made in someone else's directory
+        raise UsageError(
+            f"{option}: '{path}' is not a composim run directory (no composim manifest.json)"
+        )
+    return RunLock(Path(path), option)
+
+
+class RunDirectory:
+    """A run directory being written; `finish()` marks it complete.
+
+    Args:
+        path: The directory. A new one is created; an existing one is replaced only with
+            `force` and only if composim wrote it (`sim.io.ownership`).
+        command: The command writing it (recorded in the manifest).
+        config: The resolved config, written as config.toml.
+        force: Replace an existing run directory.
+        option: The option naming the directory, for messages.
+
+    Raises:
+        UsageError: the directory exists (without `force`), is not composim's, is being
+            written by another process, or cannot be created.
+    """
+
+    lock: RunLock | None = None  # held from creation to finish(); released if the run fails
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        command: str,
+        config: dict,
+        force: bool = False,
+        option: str = "--out",
+    ):
         from sim import __version__
 
         self.path = Path(path)
-        check_new_output(self.path, force)
-        if self.path.exists() and not self.path.is_dir():
-            raise UsageError(f"--out '{self.path}' exists and is not a directory")
-        not_a_run = not (self.path / MANIFEST).is_file()
-        if self.path.is_dir() and any(self.path.iterdir()) and not_a_run:
-            raise UsageError(
-                f"--out '{self.path}' is a directory that is not a composim run "
-                "(no manifest.json): refusing to replace it, even with --force"
-            )
-        try:
-            if self.path.exists():
-                shutil.rmtree(self.path)
-            self.path.mkdir(parents=True)
-        except OSError as exc:
-            raise UsageError(
-                f"--out '{self.path}': cannot create the directory ({exc.strerror})"
-            ) from None
+        self.lock = self._claim(force, option)
         self.files: list[str] = []
         self.manifest = {
             "status": "incomplete",
@@ -172,56 +247,100 @@ class RunDirectory:
         self._write_manifest()
         self.write_text("config.toml", to_toml(config))
 
-    def _write_manifest(self) -> None:
-        atomic_write_text(self.path / MANIFEST, json.dumps(self.manifest, indent=2) + "\n")
+    def _claim(self, force: bool, option: str) -> RunLock:
+        """Create the directory, or empty an existing one of composim's; lock it either way."""
+        path = self.path
+        if not os.path.lexists(path):
+            try:
+                path.mkdir(parents=True)
+                return RunLock(path, option)
+            except OSError as exc:
+                if not (isinstance(exc, FileExistsError) and os.path.lexists(path)):
+                    raise UsageError(
+                        f"{option} '{path}': cannot create the directory ({exc.strerror})"
+                    ) from None
+                # made by someone else this instant: handled as an existing directory
+        check_new_output(path, force)
+        plan_replacement(path, option, check_hashes=False)  # before a lock file goes in it
+        lock = RunLock(path, option)
+        try:
+            # checked again under the lock: what is there now is what gets removed
+            remove(path, plan_replacement(path, option), keep=(LOCK,))
+        except BaseException:
+            lock.release()
+            raise
+        return lock
+
+    def _write_manifest(self, *, sync: bool = True) -> None:
+        text = json.dumps(self.manifest, indent=2) + "\n"
+        atomic_write_text(self.path / MANIFEST, text, sync=sync)
+
+    def _list(self, name: str) -> None:
+        """List `name` in the manifest before it is written (a replaced run's own file)."""
+        if name not in self.files:
+            self.files.append(name)
+        files = self.manifest["files"]
+        if name not in files:
+            files[name] = None  # hashed by finish()
+            self._write_manifest(sync=False)
 
     def file(self, name: str) -> Path:
-        """Path of a file inside the run directory (parents created; never outside it)."""
+        """Path of a file inside the run directory (listed, parents made; never outside it)."""
         p = member_path(self.path, name)
-        p.parent.mkdir(parents=True, exist_ok=True)
+        check_regular_target(p)  # before it is listed: a link or FIFO there is not ours
+        self._list(name)
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise output_error(p, exc) or exc from None
         return p
 
     def add(self, name: str) -> None:
         """Register a file written into the directory by other code (e.g. a recording)."""
         member_path(self.path, name)
-        if name not in self.files:
-            self.files.append(name)
+        self._list(name)
 
     def write_text(self, name: str, text: str) -> Path:
         p = self.file(name)
         atomic_write_text(p, text)
-        self.add(name)
         return p
 
     def write_bytes(self, name: str, data: bytes) -> Path:
         p = self.file(name)
         atomic_write_bytes(p, data)
-        self.add(name)
         return p
 
     def write_parquet(self, name: str, table) -> Path:
         import pyarrow.parquet as pq
 
         p = self.file(name)
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
+        except OSError as exc:
+            raise output_error(p, exc) or exc from None
         os.close(fd)
         try:
             pq.write_table(table, tmp)
             os.chmod(tmp, _file_mode())
+            check_regular_target(p)
             os.replace(tmp, p)
-        except BaseException:
+        except BaseException as exc:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
+            failure = output_error(p, exc)
+            if failure is not None:
+                raise failure from None
             raise
-        self.add(name)
         return p
 
     def timing(self, stage: str, seconds: float) -> None:
         self.manifest["timings_s"][stage] = round(seconds, 3)
 
     def finish(self) -> None:
-        """Hash every file and mark the run complete."""
+        """Hash every file, mark the run complete, and give up the directory's lock."""
         self.manifest["files"] = {n: sha256(member_path(self.path, n)) for n in self.files}
         self.manifest["end_time"] = _now()
         self.manifest["status"] = "complete"
         self._write_manifest()
+        if self.lock is not None:
+            self.lock.release()

@@ -92,7 +92,10 @@ class _ResumedDirectory(RunDirectory):
     """A sweep's run directory opened again for --resume (its manifest read back)."""
 
     def __init__(self, path: Path):  # deliberately not RunDirectory.__init__: keep the files
+        from sim.io.rundir import lock_existing_run
+
         self.path = Path(path)
+        self.lock = lock_existing_run(self.path)  # one writer: refused while another runs
         self.files = []
         self.manifest = json.loads((self.path / MANIFEST).read_text())
 

@@ -286,6 +286,13 @@ def test_rrd_to_an_existing_file_needs_force(cli, tmp_path):
     ]
     assert out == ""
     assert path.read_bytes() == b"precious"
+    # --force replaces only a recording: a file of other bytes stays, even with --force
+    status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
+    assert status == 2 and "not a file composim wrote" in err, err
+    assert path.read_bytes() == b"precious"
+    path.unlink()
+    status, _, err = cli("trial", "--interface", "independence", "--rrd", str(path))
+    assert status == 0, err
     status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
     assert status == 0, err
     assert "/risk/oracle" in RecordingData(path).entities

@@ -20,6 +20,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from sim.errors import UsageError
+from sim.io.ownership import check_regular_target
 
 # Colours [RGB] per interface kind, shared by every view of every recording.
 # Brighter than the figures' palette (viz.figures.paper), which is made for white paper: the
@@ -78,7 +79,8 @@ def write_recording(
     final path is left as it was: an interrupted write never looks complete.
 
     Raises:
-        UsageError: the directory cannot be created or written.
+        UsageError: the directory cannot be created or written, the file system did not
+            take the recording (full or read-only), or `path` is not a regular file.
     """
     path = Path(path)
     try:
@@ -89,12 +91,43 @@ def write_recording(
     os.close(fd)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
-        _write_stream(tmp, application_id, log, blueprint)
+        try:
+            _write_stream(tmp, application_id, log, blueprint)
+        except RuntimeError as exc:
+            if "File-writer" not in str(exc):  # the SDK's file sink stopped: a write failed
+                raise
+            raise _refused(path, tmp) from None
+        if not _has_footer(tmp):  # the sink logs a failed write, but does not raise
+            raise _refused(path, tmp)
+        check_regular_target(path)  # never renamed over a link, a device or a FIFO
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+FOOTER = b"RRF2FOOT"  # how a complete recording file ends (then 4 bytes of version)
+
+
+def _has_footer(tmp: str) -> bool:
+    with open(tmp, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(f.tell() - 12, 0))
+        return FOOTER in f.read()
+
+
+def _refused(path: Path, tmp: str) -> UsageError:
+    """The one-line error of a recording the file system did not take in full."""
+    try:
+        read_only = bool(os.statvfs(tmp).f_flag & os.ST_RDONLY)
+    except OSError:
+        read_only = False
+    reason = "read-only file system" if read_only else "no space left on device, or a quota"
+    return UsageError(
+        f"cannot write recording '{path}' ({reason}); no partial file is left (a run "
+        "directory stays marked incomplete): make room, then run again"
+    )
 
 
 def send_blueprint(stream: rr.RecordingStream, application_id: str, blueprint) -> None:
