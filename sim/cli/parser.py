@@ -43,7 +43,9 @@ def _experiments(sub) -> None:
 
     p = sub.add_parser("closedloop", help="closed-loop crossing trials (paper Sec. IV-B)")
     add_options(p, closedloop.OPTIONS)
-    p.add_argument("--record-collisions", default="0", help="record the first N collided trials")
+    p.add_argument(
+        "--record-collisions", default="0", help="record the first N collided trials (default 0)"
+    )
     _add_output(p, rrd="write the batch statistics as a Rerun recording")
 
     p = sub.add_parser("trial", help="replay one trial by its index, step by step")
@@ -58,13 +60,17 @@ def _paper(sub) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--seed", default=SEED.default, help=f"root seed (default {SEED.default})")
-    p.add_argument("--workers", default="2", help="worker processes (results do not depend on it)")
+    p.add_argument(
+        "--workers", default="2", help="worker processes; results do not depend on it (default 2)"
+    )
 
 
 def _sweep(sub) -> None:
     p = sub.add_parser("sweep", help="a parameter sweep from a sweep file (runs/*.toml)")
     p.add_argument("file", help="sweep file: experiment, [params], [grid], [[zip]]")
-    p.add_argument("--executor", default="serial", help="serial | processes | dask; default serial")
+    p.add_argument(
+        "--executor", default="serial", help="serial | processes | dask (default serial)"
+    )
     p.add_argument("--scheduler", help="address of a running Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--workers", help="worker processes (default: the usable cores)")
     p.add_argument("--out", help="run directory (default: FILE without .toml, plus -sweep)")
@@ -89,7 +95,11 @@ def _audit(sub) -> None:
         "--weights", action="append", help="weights W,W,... of sum w_i e_i; more: ';' or repeat"
     )
     p.add_argument("--group-by", help="audit each value of this column apart (regimes)")
-    p.add_argument("--levels", default="0.5,0.8,0.9,0.95", help="nominal coverage levels")
+    p.add_argument(
+        "--levels",
+        default="0.5,0.8,0.9,0.95",
+        help="nominal coverage levels (default 0.5,0.8,0.9,0.95)",
+    )
     p.add_argument("--tolerance", default="0.02", help="coverage tolerance (default 0.02)")
     p.add_argument("--bootstrap", default="1000", help="bootstrap resamples (default 1000, 0: off)")
     p.add_argument("--drop-missing", action="store_true", help="drop rows with invalid values")

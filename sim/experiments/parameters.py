@@ -9,7 +9,12 @@ of failing, or returning NaN, after the work.
 from __future__ import annotations
 
 from estimators.copulas import parse_copula, parse_marginal
-from estimators.interfaces import INTERFACES, PAPER_INTERFACES, canonical_interface_name
+from estimators.interfaces import (
+    INTERFACES,
+    PAPER_INTERFACES,
+    available_interfaces,
+    canonical_interface_name,
+)
 from estimators.laws import make_error_law
 from sim.errors import UsageError
 from sim.model.randomness import DEFAULT_SEED
@@ -38,15 +43,29 @@ def _copula_name(text: str) -> str:
     return text.strip()
 
 
+ALL_BOUND = 0.5  # the bound RB of a parameterised interface in `all` (budget:0.5, as in paper)
+
+
+def _every_interface() -> tuple[str, ...]:
+    """Every registered interface: the paper's four first, then the registry's order."""
+    names = [f"{k}:{ALL_BOUND:g}" if c.takes_parameter else k for k, c in INTERFACES.items()]
+    return (*PAPER_INTERFACES, *(n for n in names if n not in PAPER_INTERFACES))
+
+
+ALL_INTERFACES = _every_interface()
+INTERFACE_WORDS = {"all": ALL_INTERFACES, "paper": PAPER_INTERFACES}  # words for lists
 RHO = Option("rho", PAPER_RHO, "error correlations", many=True, lo=-1.0, hi=1.0)
 INTERFACE = Option(
     "interface",
     ",".join(PAPER_INTERFACES),
-    "interfaces: " + ", ".join(INTERFACES),
+    "interfaces, comma-separated: "
+    + ", ".join(available_interfaces())
+    + f"; paper: the paper's four; all: every one (budget as budget:{ALL_BOUND:g})",
     kind=str,
     many=True,
     parse=canonical_interface_name,
     field="interfaces",
+    expand=INTERFACE_WORDS,
 )
 SIGMA_P = Option("sigma_p", "0.30", "position error std [m]", lo=SIGMA_RANGE[0], hi=SIGMA_RANGE[1])
 SIGMA_V = Option(

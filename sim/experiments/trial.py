@@ -25,16 +25,7 @@ from sim.options import Option, config_fields
 
 OPTIONS: tuple[Option, ...] = (
     p.RHO.with_default("0.9", "error correlation"),
-    Option(
-        "interface",
-        "all",
-        "an interface, a list, or all (the paper's four)",
-        kind=str,
-        many=True,
-        parse=p.INTERFACE.parse,
-        field="interfaces",
-        expand={"all": p.PAPER_INTERFACES},
-    ),
+    p.INTERFACE.with_default("paper"),
     Option("alpha", "0.05", "risk threshold", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
     Option("index", "0", "trial index in the batch", kind=int),
     p.TRIALS.with_default("30000", "batch size the index belongs to"),

@@ -62,9 +62,9 @@ def steps_of(rec: RecordingData, entity: str, component: str) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def cli_trial(tmp_path_factory):
-    """`composim trial --interface all --format json --rrd` once: (document, recording path)."""
+    """`composim trial --interface paper --format json --rrd` once: (document, recording)."""
     path = tmp_path_factory.mktemp("trial") / "trial.rrd"
-    args = ["trial", "--rho", "0.9", "--interface", "all", "--index", str(INDEX)]
+    args = ["trial", "--rho", "0.9", "--interface", "paper", "--index", str(INDEX)]
     args += ["--format", "json", "--rrd", str(path)]
     proc = subprocess.run(
         [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, timeout=300

@@ -1,10 +1,12 @@
 """The command line's contract on bad input: exit 2, one line `composim: error: ...` on
 stderr, no traceback, nothing on stdout and nothing written (SPEC section 7)."""
 
+import json
 import signal
 
 import pytest
 
+from estimators.interfaces import INTERFACES, PAPER_INTERFACES
 from sim.cli import main
 
 # Bad values every command checks the same way. argparse needs `--opt=-x` for negatives.
@@ -178,3 +180,81 @@ def test_other_formats(cli, fmt):
     assert len(lines) == (4 + 1 if fmt == "csv" else 4 + 2)
     if fmt == "csv":
         assert lines[0].startswith("rho,") and ",interface," in lines[0]
+
+
+# ---------------------------------------------------------------- interface words, help text
+
+SMALL = {
+    "openloop": ["--samples=50", "--rho=0"],
+    "closedloop": ["--trials=20", "--rho=0"],
+    "trial": ["--index=1"],
+}
+
+
+def _interfaces_of(command: str, out: str) -> list[str]:
+    document = json.loads(out)
+    if command == "trial":
+        return list(document["interfaces"])
+    return list(dict.fromkeys(row["interface"] for row in document["rows"]))
+
+
+@pytest.mark.parametrize("command", list(SMALL))
+def test_all_is_every_registered_interface_and_paper_the_papers_four(command, capsys):
+    """`all` is the registry, in every command (budget at its documented bound 0.5);
+    `paper` is the paper's four; both are named in --help."""
+    every = [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items()]
+    for word, expected in (("all", every), ("paper", list(PAPER_INTERFACES))):
+        status, out, err = run_main(
+            capsys, command, *SMALL[command], "--interface", word, "--format", "json"
+        )
+        assert status == 0, err
+        names = _interfaces_of(command, out)
+        assert sorted(names) == sorted(expected), (word, names)
+    assert _interfaces_of(command, run_main(capsys, command, *SMALL[command], "--format=json")[1])[
+        :4
+    ] == list(PAPER_INTERFACES)
+    text = help_text(command)
+    assert "all: every one (budget as budget:0.5)" in " ".join(text.split())
+    assert "paper: the paper's four" in " ".join(text.split())
+
+
+def test_trial_default_is_still_the_papers_four(capsys):
+    status, out, err = run_main(capsys, "trial", "--index=1", "--format=json")
+    assert status == 0, err
+    assert _interfaces_of("trial", out) == list(PAPER_INTERFACES)
+
+
+def help_text(*command: str) -> str:
+    from sim.cli import build_parser
+
+    parser = build_parser()
+    if not command:
+        return parser.format_help()
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command[0]]
+    return sub.format_help()
+
+
+COMMAND_NAMES = ["openloop", "calibration", "closedloop", "trial", "paper", "sweep", "audit"]
+# words of the code, not of its users ("module" is theirs: their estimator modules)
+INTERNAL = ("import", "viz", "sim.", "sim/", "package", "internal", "todo", "None", "argparse")
+
+
+@pytest.mark.parametrize("command", [None, *COMMAND_NAMES])
+def test_help_is_user_facing_text_only(command):
+    """No note about the code (its imports, packages, internals), every command listed at
+    the top level, and every option that has a default states it."""
+    from sim.cli import build_parser
+
+    text = help_text(*([command] if command else []))
+    for word in INTERNAL:
+        assert word.lower() not in text.lower() if word.islower() else word not in text, word
+    if command is None:
+        for name in COMMAND_NAMES:
+            assert name in text
+        return
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    for action in sub._actions:
+        if action.default in (None, False) or action.dest == "help":
+            continue
+        assert f"default {action.default}" in " ".join((action.help or "").split()), action.dest

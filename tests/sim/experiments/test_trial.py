@@ -101,7 +101,7 @@ def test_replay_equals_batch_for_every_interface(rho):
 
 
 def test_trial_document(cli):
-    """JSON of a trial: the world of index K, every paper interface for 'all', one record
+    """JSON of a trial: the world of index K, the paper's four interfaces by default, one record
     per step, and the index does not depend on --trials (the batch it belongs to)."""
     args = ("trial", "--index", "1500", "--rho=-0.3", "--format", "json", "--seed", "5")
     status, out, err = cli(*args, "--trials", "2000")
