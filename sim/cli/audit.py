@@ -63,7 +63,7 @@ def cmd_audit(args) -> int:
 
         figures = write_audit_figures(run, result, document)
         run.write_text("audit.json", to_json(document))
-        run.write_text("audit.csv", to_csv(document["rows"]))
+        run.write_text("audit.csv", to_csv(document["rows"], lists="columns"))
         run.write_text("audit.md", audit.audit_markdown(document, figures))
         run.manifest["input"] = {"file": data.path, "sha256": sha256(Path(data.path))}
         run.timing("audit", elapsed)

@@ -36,7 +36,7 @@ def emit(args, document: dict, columns: list[Column]) -> None:
     if fmt == "json":
         sys.stdout.write(to_json(document))
     elif fmt == "csv":
-        sys.stdout.write(to_csv(document["rows"]))
+        sys.stdout.write(to_csv(document["rows"], lists="columns"))
     else:
         sys.stdout.write(to_table(document["rows"], columns))
 
@@ -84,7 +84,7 @@ def open_run(args, command: str, config: dict):
 
 def write_summaries(run, rows, columns, extra: str = "") -> None:
     """summary.csv and summary.md of a run directory."""
-    run.write_text("summary.csv", to_csv(rows))
+    run.write_text("summary.csv", to_csv(rows, lists="columns"))
     table = to_table(rows, columns)
     run.write_text(
         "summary.md", f"# composim {run.manifest['command']}\n\n```\n{table}```\n{extra}"

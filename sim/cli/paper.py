@@ -86,7 +86,7 @@ def write_results(paper: PaperRun, run: RunDirectory, log: StageLog) -> None:
     t0 = time.perf_counter()
     for name, text in report.render_comparison(results).items():
         run.write_text(name, text)
-    run.write_text("summary.csv", to_csv(summary_rows(results)))
+    run.write_text("summary.csv", to_csv(summary_rows(results), lists="columns"))
     for name, text in report.render_extension_tables(results["extensions"], results).items():
         run.write_text(f"{EXTENSIONS_DIR}/{name}", text)
     timings["report"] = time.perf_counter() - t0

@@ -37,7 +37,7 @@ def _print_tables(document: dict, fmt: str) -> None:
     for name, entry in document["interfaces"].items():
         rows = entry["steps"]
         if fmt == "csv":
-            sys.stdout.write(to_csv([{"interface": name, **r} for r in rows]))
+            sys.stdout.write(to_csv([{"interface": name, **r} for r in rows], lists="columns"))
             continue
         print(
             f"# trial {config['index']}, interface {name}, rho {config['rho']:+g}, "

@@ -8,16 +8,38 @@ import json
 import math
 from collections.abc import Callable, Sequence
 
+LIST_FORMS = ("columns", "joined")  # how `flatten` writes a list: see its docstring
 
-def flatten(row: dict, prefix: str = "") -> dict:
-    """Nested dicts become prefixed keys: {"coverage": {"0.95": x}} -> {"coverage_0.95": x}."""
+
+def flatten(row: dict, prefix: str = "", *, lists: str = "joined") -> dict:
+    """One flat record of a row: every cell a single value, for CSV and Parquet.
+
+    Nested dicts become prefixed keys: {"coverage": {"0.95": x}} -> {"coverage_0.95": x}.
+
+    Args:
+        row: A result row (JSON-like: dicts, lists, scalars).
+        prefix: Put before every key.
+        lists: "columns": a list becomes one column per element, numbered from 0
+            ({"rho_ci": [a, b]} -> rho_ci_0, rho_ci_1; a matrix -> name_0_0, name_0_1, ...),
+            so that every cell holds one value (tidy CSV); an empty list is one empty cell.
+            "joined": the elements' text joined by spaces in one cell, as the paper's
+            pinned results files hold them.
+
+    Returns:
+        Column name -> value, in the row's order.
+    """
+    if lists not in LIST_FORMS:
+        raise ValueError(f"lists: '{lists}' is not one of {', '.join(LIST_FORMS)}")
     out = {}
     for key, value in row.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):
-            out.update(flatten(value, f"{name}_"))
-        elif isinstance(value, list | tuple):
+            out.update(flatten(value, f"{name}_", lists=lists))
+        elif isinstance(value, list | tuple) and lists == "joined":
             out[name] = " ".join(str(v) for v in value)
+        elif isinstance(value, list | tuple):
+            elements = {str(i): v for i, v in enumerate(value)}
+            out.update(flatten(elements, f"{name}_", lists=lists) if value else {name: None})
         else:
             out[name] = value
     return out
@@ -38,9 +60,16 @@ def to_json(document: dict) -> str:
     return json.dumps(clean(document), indent=2, allow_nan=False) + "\n"
 
 
-def to_csv(rows: Sequence[dict]) -> str:
-    """One CSV line per row, nested values flattened; columns in first-seen order."""
-    flat = [flatten(r) for r in rows]
+def to_csv(rows: Sequence[dict], *, lists: str = "joined") -> str:
+    """One CSV line per row, nested values flattened; columns in first-seen order.
+
+    Args:
+        rows: The result rows.
+        lists: How a list is written (`flatten`): "columns" for tidy CSV, one value per
+            cell, as every command writes; "joined" keeps the form of the pinned results
+            files of the paper (the default, for them).
+    """
+    flat = [flatten(r, lists=lists) for r in rows]
     columns: list[str] = []
     for r in flat:
         columns.extend(k for k in r if k not in columns)

@@ -317,8 +317,9 @@ def _write_results(run: RunDirectory, rows: list[dict], tasks: list[Task], elaps
     """results.csv and results.parquet; the manifest lists them with every part."""
     from sim.io.formats import flatten, to_csv
 
-    run.write_text("results.csv", to_csv(rows))
-    run.write_bytes("results.parquet", parquet_bytes(results_table([flatten(r) for r in rows])))
+    run.write_text("results.csv", to_csv(rows, lists="columns"))  # one value per cell
+    flat = [flatten(r, lists="columns") for r in rows]
+    run.write_bytes("results.parquet", parquet_bytes(results_table(flat)))
     run.files = ["config.toml", "results.csv", "results.parquet"]
     if any(t.with_trials for t in tasks):
         run.files += [f"trials/part-{t.task_id}.parquet" for t in tasks]
