@@ -459,7 +459,7 @@ def test_one_writer_per_run_directory(tmp_path, capsys):
     assert not (out / LOCK).exists()
 
 
-def test_a_sweep_resume_and_force_wait_for_no_one_but_refuse_a_live_writer(tmp_path, capsys):
+def test_sweep_resume_and_force_are_refused_while_another_writes(tmp_path, capsys):
     sweep = tmp_path / "s.toml"
     sweep.write_text('experiment = "closedloop"\n[params]\ntrials = 40\n[grid]\nrho = [0.0]\n')
     out = tmp_path / "run"
