@@ -562,13 +562,17 @@ def test_full_disk_during_sweep_is_one_line_and_resumes(small_disk, tmp_path, ca
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
 
 
-def test_full_disk_during_a_recording_is_one_line(small_disk, capsys):
-    path = small_disk / "closedloop.rrd"
+def test_full_disk_during_a_recording_is_one_line(small_disk, tmp_path, capsys):
+    """The recording is refused, with no file left; the next one, elsewhere, is written
+    (the SDK reports the failed one's sink again at every later write)."""
+    path = small_disk / "trial.rrd"
     big = small_disk / "filler"
     big.write_bytes(b"\0" * (1024 * 1024 - 64 * 1024))  # leave 64 kB
     status, _, err = run_main(capsys, "trial", "--index=40", "--rrd", path)
     assert_full_disk_line(status, err, str(path))
     assert not path.exists() and not list(small_disk.glob("*.part"))
+    status, _, err = run_main(capsys, "trial", "--index=40", "--rrd", tmp_path / "next.rrd")
+    assert status == 0, err
 
 
 def test_full_disk_in_an_atomic_write_is_one_line_anywhere(tmp_path, monkeypatch):

@@ -94,10 +94,11 @@ def write_recording(
         try:
             _write_stream(tmp, application_id, log, blueprint)
         except RuntimeError as exc:
-            if "File-writer" not in str(exc):  # the SDK's file sink stopped: a write failed
+            # A file sink stopped on a failed write: this one's, or an earlier recording's
+            # (the SDK raises that again at every later cleanup); the file tells which.
+            if "File-writer" not in str(exc):
                 raise
-            raise _refused(path, tmp) from None
-        if not _has_footer(tmp):  # the sink logs a failed write, but does not raise
+        if not _has_footer(tmp):  # the sink logs a failed write, but need not raise
             raise _refused(path, tmp)
         check_regular_target(path)  # never renamed over a link, a device or a FIFO
         os.replace(tmp, path)
@@ -179,6 +180,12 @@ def _write_stream(tmp: str, application_id: str, log, blueprint) -> None:
             if blueprint is not None:
                 # active as well as default: each file's layout matches its own entities
                 send_blueprint(stream, application_id, blueprint)
+    except BaseException:
+        # a sink that failed (a full disk) would stay among the streams the SDK flushes,
+        # and fail every later write in this process: detach it first
+        with contextlib.suppress(Exception):
+            stream.disconnect()
+        raise
     finally:
         del stream
         # frees the native threads of streams no longer referenced (2 per stream)
