@@ -242,9 +242,22 @@ def _killed_sweep(d: Path) -> Path:
     return d / "run"
 
 
+def _interrupted_run_listing_nothing(d: Path) -> Path:
+    """Cut short while computing, by a version that listed files only when complete."""
+    out = composim_run(d)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.update(status="incomplete", files={})
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    for p in out.iterdir():
+        if p.name not in ("manifest.json", "config.toml"):
+            p.unlink()
+    return out
+
+
 OURS = {
     "a complete run": composim_run,
     "an interrupted run": _interrupted_run,
+    "an interrupted run listing nothing": _interrupted_run_listing_nothing,
     "a killed sweep": _killed_sweep,
     "an empty directory": lambda d: (d / "run").mkdir() or d / "run",
 }

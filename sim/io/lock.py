@@ -16,12 +16,14 @@ import fcntl
 import gc
 import os
 import stat
+import warnings
 import weakref
 from pathlib import Path
 
 from sim.errors import UsageError
 
 LOCK = ".composim.lock"  # the lock file's name inside a run directory
+UNSUPPORTED = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS}  # flock on some network mounts
 
 # fd -> lock held by this process (weak: a lock whose run is dropped is released)
 _HELD: weakref.WeakValueDictionary[int, RunLock] = weakref.WeakValueDictionary()
@@ -93,6 +95,14 @@ class RunLock:
             try:
                 _flock(fd, self.directory)
             except OSError as exc:
+                if exc.errno in UNSUPPORTED:  # a file system without locks: run unlocked
+                    warnings.warn(
+                        f"{option}: '{self.directory}' cannot be locked ({exc.strerror}); "
+                        "make sure no other composim writes it",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    break
                 os.close(fd)
                 if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise

@@ -14,10 +14,11 @@ A run directory (`--out`) may be replaced when all of this holds:
   `start_time`, `timings_s` and `files` (file name -> SHA-256, or null while the run is
   incomplete);
 - every entry below it is a regular file or a directory (no link, device, FIFO or
-  socket); every file is the manifest, the lock file, a file the manifest lists, the
-  temporary file of an atomic write (`.NAME.XXXXXXXX.part`) or, in a sweep's directory,
-  a task record `tasks/N.json` or a trial part `trials/part-N.parquet`; every directory
-  is the folder of one of those;
+  socket); every file is the manifest, `config.toml` (written beside it at creation, so
+  also in runs of versions that listed files only when complete), the lock file, a file
+  the manifest lists, the temporary file of an atomic write (`.NAME.XXXXXXXX.part`) or,
+  in a sweep's directory, a task record `tasks/N.json` or a trial part
+  `trials/part-N.parquet`; every directory is the folder of one of those;
 - if the run is complete, every listed file still has its listed SHA-256 (a file changed
   since composim wrote it is someone's work now).
 
@@ -42,6 +43,7 @@ from sim.errors import UsageError
 from sim.io.lock import LOCK
 
 MANIFEST = "manifest.json"
+CONFIG = "config.toml"  # every run directory's resolved config, written with its manifest
 MANIFEST_MAX_BYTES = 256 * 2**20  # a sweep of 10^5 tasks lists ~10 MB
 STATUSES = ("incomplete", "complete")
 _PART = re.compile(r"\..+\.part")  # mkstemp name of an atomic write: .NAME.XXXXXXXX.part
@@ -215,7 +217,13 @@ def plan_replacement(path: Path, option: str = "--out", *, check_hashes: bool = 
             f"{option} '{path}' is the working directory or one of its parents; "
             "refusing to replace it, even with --force"
         )
-    entries = _entries(path)
+    try:
+        entries = _entries(path)
+    except OSError as exc:  # an unreadable folder: what it holds cannot be known to be ours
+        raise UsageError(
+            f"{option} '{path}': cannot read '{exc.filename}' ({exc.strerror}): refusing to "
+            "replace the directory"
+        ) from None
     lock = [(rel, mode) for rel, mode in entries if rel == LOCK and stat.S_ISREG(mode)]
     if len(entries) == len(lock):  # empty, but for a lock file (a writer's, or stale)
         return Removal(tuple(rel for rel, _ in lock), ())
@@ -238,7 +246,7 @@ def plan_replacement(path: Path, option: str = "--out", *, check_hashes: bool = 
             continue
         ours = stat.S_ISREG(mode) and (
             rel in listed
-            or (parent == "." and name in (MANIFEST, LOCK))
+            or (parent == "." and name in (MANIFEST, CONFIG, LOCK))
             or (_PART.fullmatch(name) and (parent == "." or parent in folders))
             or (parent in unlisted and unlisted[parent].fullmatch(name))
         )
