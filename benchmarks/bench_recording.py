@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_recording.py [--repeats 5]
 
 Measures, on this machine:
-  1. `composim trial --rho 0.9 --interface all --index 40` with and without --rrd, end to
+  1. `composim trial --rho 0.9 --interface paper --index 40` with and without --rrd, end to
      end in fresh processes (median of interleaved runs); target: --rrd adds < 0.3 s;
   2. the parts of that difference: importing viz.recordings.trial (i.e. rerun) in a
      process that already imported sim, and record_trial itself (in-process median);
@@ -28,7 +28,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-TRIAL = ["trial", "--rho", "0.9", "--interface", "all", "--index", "40", "--format", "json"]
+TRIAL = ["trial", "--rho", "0.9", "--interface", "paper", "--index", "40", "--format", "json"]
 
 
 def _run_cli(args: list[str]) -> tuple[float, float]:
@@ -55,7 +55,7 @@ def bench_cli(repeats: int, tmp: Path) -> None:
     for k, what in ((0, "wall"), (1, "CPU")):
         a = statistics.median(t[k] for t in plain)
         b = statistics.median(t[k] for t in recorded)
-        print(f"composim trial --interface all ({what}): {a:.3f} s; with --rrd: {b:.3f} s; "
+        print(f"composim trial --interface paper ({what}): {a:.3f} s; with --rrd: {b:.3f} s; "
               f"adds {b - a:.3f} s")  # fmt: skip
 
 

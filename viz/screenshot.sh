@@ -32,7 +32,7 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then  # the viewer warns without one
 fi
 mkdir -p "$OUT"
 
-"$BIN/composim" trial --rho 0.9 --interface all --index "$K" --rrd "$WORK/trial.rrd" >/dev/null
+"$BIN/composim" trial --rho 0.9 --interface paper --index "$K" --rrd "$WORK/trial.rrd" >/dev/null
 "$BIN/composim" paper --quick --quiet --out "$WORK/paper" >/dev/null
 R=$WORK/paper/recordings
 

@@ -63,7 +63,7 @@ def cmd_audit(args) -> int:
 
         figures = write_audit_figures(run, result, document)
         run.write_text("audit.json", to_json(document))
-        run.write_text("audit.csv", to_csv(document["rows"]))
+        run.write_text("audit.csv", to_csv(document["rows"], lists="columns"))
         run.write_text("audit.md", audit.audit_markdown(document, figures))
         # a pipe was read once: its hash is of the bytes read, not of a second reading
         digest = data.sha256 or sha256(Path(data.path))

@@ -36,21 +36,28 @@ def emit(args, document: dict, columns: list[Column]) -> None:
     if fmt == "json":
         sys.stdout.write(to_json(document))
     elif fmt == "csv":
-        sys.stdout.write(to_csv(document["rows"]))
+        sys.stdout.write(to_csv(document["rows"], lists="columns"))
     else:
         sys.stdout.write(to_table(document["rows"], columns))
 
 
+RERUN_SIGNATURE = b"RRF2"  # the first bytes of every Rerun recording file
+
+
 def rrd_path(args) -> Path | None:
-    """The checked --rrd path (refused before any work), or None."""
+    """The checked --rrd path (refused before any work), or None.
+
+    With --force an existing recording is replaced; never a link, a device, a FIFO, or a
+    file that is not a Rerun recording (`sim.io.ownership.check_output_file`).
+    """
     if getattr(args, "rrd", None) is None:
         return None
-    from sim.io.rundir import check_new_output
+    from sim.io.ownership import check_output_file
 
     path = Path(args.rrd)
-    if path.is_dir():
-        raise UsageError(f"--rrd: '{path}' is a directory, not a file")
-    check_new_output(path, args.force, "recording")
+    check_output_file(
+        path, force=args.force, what="recording", option="--rrd", signature=RERUN_SIGNATURE
+    )
     check_writable_place("--rrd", path)
     return path
 
@@ -77,7 +84,7 @@ def open_run(args, command: str, config: dict):
 
 def write_summaries(run, rows, columns, extra: str = "") -> None:
     """summary.csv and summary.md of a run directory."""
-    run.write_text("summary.csv", to_csv(rows))
+    run.write_text("summary.csv", to_csv(rows, lists="columns"))
     table = to_table(rows, columns)
     run.write_text(
         "summary.md", f"# composim {run.manifest['command']}\n\n```\n{table}```\n{extra}"

@@ -62,9 +62,9 @@ def steps_of(rec: RecordingData, entity: str, component: str) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def cli_trial(tmp_path_factory):
-    """`composim trial --interface all --format json --rrd` once: (document, recording path)."""
+    """`composim trial --interface paper --format json --rrd` once: (document, recording)."""
     path = tmp_path_factory.mktemp("trial") / "trial.rrd"
-    args = ["trial", "--rho", "0.9", "--interface", "all", "--index", str(INDEX)]
+    args = ["trial", "--rho", "0.9", "--interface", "paper", "--index", str(INDEX)]
     args += ["--format", "json", "--rrd", str(path)]
     proc = subprocess.run(
         [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, timeout=300
@@ -291,6 +291,13 @@ def test_rrd_to_an_existing_file_needs_force(cli, tmp_path):
     ]
     assert out == ""
     assert path.read_bytes() == b"precious"
+    # --force replaces only a recording: a file of other bytes stays, even with --force
+    status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
+    assert status == 2 and "not a file composim wrote" in err, err
+    assert path.read_bytes() == b"precious"
+    path.unlink()
+    status, _, err = cli("trial", "--interface", "independence", "--rrd", str(path))
+    assert status == 0, err
     status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
     assert status == 0, err
     assert "/risk/oracle" in RecordingData(path).entities

@@ -34,6 +34,7 @@ import rerun.blueprint as rrb
 from rerun.chunk import Chunk
 
 from sim.errors import UsageError
+from sim.io.ownership import check_regular_target
 from viz.recordings.palette import ALPHA, TRUTH, interface_color
 
 __all__ = [
@@ -270,7 +271,8 @@ def write_recording(
     final path is left as it was: an interrupted write never looks complete.
 
     Raises:
-        UsageError: the directory cannot be created or written.
+        UsageError: the directory cannot be created or written, the file system did not
+            take the recording (full or read-only), or `path` is not a regular file.
     """
     path = Path(path)
     recording_id = recording_id or content_id(application_id, path.name)
@@ -284,12 +286,44 @@ def write_recording(
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
         chunks = ChunkLog(recording_id)
         log(chunks)  # everything is drawn before a stream exists
-        _write_stream(tmp, application_id, recording_id, chunks.chunks, blueprint)
+        try:
+            _write_stream(tmp, application_id, recording_id, chunks.chunks, blueprint)
+        except RuntimeError as exc:
+            # A file sink stopped on a failed write: this one's, or an earlier recording's
+            # (the SDK raises that again at every later cleanup); the file tells which.
+            if "File-writer" not in str(exc):
+                raise
+        if not _has_footer(tmp):  # the sink logs a failed write, but need not raise
+            raise _refused(path, tmp)
+        check_regular_target(path)  # never renamed over a link, a device or a FIFO
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+FOOTER = b"RRF2FOOT"  # how a complete recording file ends (then 4 bytes of version)
+
+
+def _has_footer(tmp: str) -> bool:
+    with open(tmp, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(f.tell() - 12, 0))
+        return FOOTER in f.read()
+
+
+def _refused(path: Path, tmp: str) -> UsageError:
+    """The one-line error of a recording the file system did not take in full."""
+    try:
+        read_only = bool(os.statvfs(tmp).f_flag & os.ST_RDONLY)
+    except OSError:
+        read_only = False
+    reason = "read-only file system" if read_only else "no space left on device, or a quota"
+    return UsageError(
+        f"cannot write recording '{path}' ({reason}); no partial file is left (a run "
+        "directory stays marked incomplete): make room, then run again"
+    )
 
 
 def blueprint_chunks(blueprint: rrb.Blueprint, key: str) -> list[Chunk]:
@@ -363,6 +397,12 @@ def _write_stream(tmp: str, application_id: str, recording_id: str, chunks, blue
                 # in the file; active as well as default: the file's layout is its own
                 stream.flush()
                 send_blueprint(stream, application_id, layout)
+    except BaseException:
+        # a sink that failed (a full disk) would stay among the streams the SDK flushes,
+        # and fail every later write in this process: detach it first
+        with contextlib.suppress(Exception):
+            stream.disconnect()
+        raise
     finally:
         del stream
         # frees the native threads of streams no longer referenced (2 per stream)
