@@ -74,6 +74,9 @@ def _sweep(sub) -> None:
         "--chunk-trials", help="closed-loop trials per task (default 32768, or the run's)"
     )
     p.add_argument("--no-trials", action="store_true", help="write no per-trial Parquet parts")
+    p.add_argument(
+        "--max-points", help="largest grid accepted (default 100000; the grid is counted first)"
+    )
     p.add_argument("--format", default="table", help="table | json | csv (default table)")
 
 

@@ -66,14 +66,17 @@ def sweep_columns(sweep) -> list[Column]:
 
 def cmd_sweep(args) -> int:
     from sim.parallel.sweep import default_out, run_sweep
-    from sim.parallel.sweepfile import load_sweep
+    from sim.parallel.sweepfile import MAX_POINTS, load_sweep
 
     check_format(args)
     executor = sweep_executor(args)
     chunk = None
     if args.chunk_trials is not None:
         chunk = opt.number("--chunk-trials", args.chunk_trials, lo=1, hi=MAX_TRIALS, kind=int)
-    sweep = load_sweep(Path(args.file))
+    max_points = MAX_POINTS
+    if args.max_points is not None:
+        max_points = opt.number("--max-points", args.max_points, lo=1, hi=10**9, kind=int)
+    sweep = load_sweep(Path(args.file), max_points=max_points, log=log)
     out = Path(args.out) if args.out else default_out(Path(args.file))
     result = run_sweep(
         sweep,

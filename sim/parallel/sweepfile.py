@@ -12,19 +12,23 @@ grid point.
 
 from __future__ import annotations
 
+import codecs
 import hashlib
 import itertools
 import json
+import math
 import operator
 import re
+import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from sim.errors import UsageError
 from sim.experiments import calibration, closedloop, openloop
 from sim.io.rundir import to_toml
-from sim.options import INTEGER, NAME, NUMBER, Option, read_all
+from sim.options import INTEGER, NAME, NUMBER, Option
 
 TOP_LEVEL_KEYS = ("experiment", "params", "grid", "zip")
 
@@ -114,20 +118,43 @@ class _Axis:
     label: str  # where the file sets it, for messages
 
 
-def load_sweep(path: Path | str) -> Sweep:
+MAX_POINTS = 100_000  # grid points a sweep may have unless --max-points says otherwise
+PLAN_PROGRESS_POINTS = 10_000  # grids from this size on report progress while planned
+PLAN_PROGRESS_INTERVAL_S = 1.0  # [s] between two planning progress lines
+
+
+def load_sweep(
+    path: Path | str,
+    *,
+    max_points: int = MAX_POINTS,
+    log: Callable[[str], None] | None = None,
+) -> Sweep:
     """Read and check a sweep file.
+
+    Args:
+        max_points: The largest grid accepted; the grid is counted from its axes before any
+            point is planned.
+        log: Receives progress lines while a grid of PLAN_PROGRESS_POINTS or more is planned.
 
     Raises:
         UsageError: a missing or malformed file, an unknown key, a wrong type, an empty list,
-            zip lists of unequal length, a duplicated value, or a value the command line
-            would refuse; the message names the file and the key.
+            zip lists of unequal length, a duplicated value, a value the command line would
+            refuse, or more than `max_points` grid points; the message names the file and
+            the key.
     """
     path = Path(path)
     reader = _SweepReader(str(path), _read_toml(path))
     grid, zipped = reader.grid_axes(), reader.zip_axes()
     # axes in order: the [grid] keys, then the list-valued defaults left unset, then the zips
     axes = grid + reader.default_axes() + zipped
-    points = _points(reader.name, reader.experiment, reader.fixed, axes, reader.where)
+    size = math.prod(len(a.rows) for a in axes)
+    if size > max_points:
+        raise UsageError(
+            f"{reader.name}: the grid has {size:,} grid points, more than --max-points "
+            f"{max_points:,} (raise --max-points to run it)"
+        )
+    planner = _Planner(reader.name, reader.experiment, reader.where)
+    points = planner.points(reader.fixed, axes, size, log)
     resolved = _resolve(reader.experiment, points, axes, reader.name)
     return Sweep(
         path=path,
@@ -238,7 +265,10 @@ def _read_toml(path: Path) -> dict:
         raise UsageError(f"sweep file '{path}' is not a file")
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read()
+        if data.startswith(codecs.BOM_UTF8):  # written by some editors; not part of the TOML
+            data = data[len(codecs.BOM_UTF8) :]
+        return tomllib.loads(data.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{path}: malformed TOML: {exc}") from None
     except UnicodeDecodeError:
@@ -309,39 +339,77 @@ def _cli_text(name: str, label: str, kind: str, value) -> str:
 _OPTION = re.compile(r"^--([a-z0-9-]+): (.*)$", re.DOTALL)
 
 
-def _configure(name: str, experiment: str, texts: dict[str, str], where: dict[str, str]):
-    """Build the experiment's config with its own option parsing and checks."""
-    table, build = EXPERIMENT_OPTIONS[experiment]
-    try:
-        return build(read_all(table, texts))
-    except UsageError as exc:
+class _Planner:
+    """The grid points of one sweep, each config built by the experiment's `config_from`.
+
+    Every option's text is parsed once, not once per grid point: a grid point's values are
+    the parsed fixed values with each axis's parsed row laid over them (parsed values are
+    immutable numbers, names and tuples, so points may share them).
+    """
+
+    def __init__(self, name: str, experiment: str, where: dict[str, str]) -> None:
+        self.name, self.where = name, where
+        self.table, self.build = EXPERIMENT_OPTIONS[experiment]
+        self.options = {o.key: o for o in self.table}
+        # (key, getter, one value per point, levels) of each parameter, in column order
+        self.columns = [
+            (o.key, operator.attrgetter(o.attribute), o.condition, o.levels)
+            for o in parameters(experiment)
+        ]
+
+    def fail(self, exc: UsageError):
+        """The option's error, naming where the sweep file sets it."""
         match = _OPTION.match(str(exc))
         if match is None:
-            raise UsageError(f"{name}: {exc}") from None
+            raise UsageError(f"{self.name}: {exc}") from None
         key = match.group(1).replace("-", "_")
-        raise UsageError(f"{name}: {where.get(key, key)}: {match.group(2)}") from None
+        raise UsageError(f"{self.name}: {self.where.get(key, key)}: {match.group(2)}") from None
+
+    def read(self, texts: dict[str, str]) -> dict[str, object]:
+        try:
+            return {k: self.options[k].read(t) for k, t in texts.items()}
+        except UsageError as exc:
+            self.fail(exc)
+
+    def points(self, fixed, axes, size: int, log) -> list[GridPoint]:
+        base = self.read({o.key: fixed.get(o.key, o.default) for o in self.table})
+        rows = [
+            [self.read(dict(zip(axis.keys, row, strict=True))) for row in axis.rows]
+            for axis in axes
+        ]
+        report = log if log is not None and size >= PLAN_PROGRESS_POINTS else None
+        if report:
+            report(f"sweep: planning {size:,} grid points")
+        last = time.perf_counter()
+        points = []
+        for combo in itertools.product(*rows):
+            values = dict(base)
+            for parsed in combo:
+                values.update(parsed)
+            try:
+                config = self.build(values)
+            except UsageError as exc:
+                self.fail(exc)
+            points.append(GridPoint(len(points), self.parameters(config), config))
+            if report and time.perf_counter() - last >= PLAN_PROGRESS_INTERVAL_S:
+                last = time.perf_counter()
+                report(f"sweep: planned {len(points):,} of {size:,} grid points")
+        return points
+
+    def parameters(self, config) -> dict:
+        """Every parameter of a single-condition config, resolved, in column order."""
+        values = {}
+        for key, get, condition, levels in self.columns:
+            value = get(config)
+            if condition:
+                (value,) = value  # one value per grid point (checked by _cli_text for names)
+            values[key] = list(value) if levels else value
+        return values
 
 
-def _points(name, experiment, fixed, axes, where) -> list[GridPoint]:
-    points = []
-    for combo in itertools.product(*(range(len(a.rows)) for a in axes)):
-        texts = dict(fixed)
-        for axis, i in zip(axes, combo, strict=True):
-            texts.update(zip(axis.keys, axis.rows[i], strict=True))
-        config = _configure(name, experiment, texts, where)
-        points.append(GridPoint(len(points), _parameters(experiment, config), config))
-    return points
-
-
-def _parameters(experiment: str, c) -> dict:
-    """Every parameter of a single-condition config, resolved, in column order."""
-    values = {}
-    for o in parameters(experiment):
-        value = operator.attrgetter(o.attribute)(c)
-        if o.condition:
-            (value,) = value  # one value per grid point (checked by _cli_text for names)
-        values[o.key] = list(value) if o.levels else value
-    return values
+def _token(row: tuple) -> str:
+    """A comparable spelling of an axis row: -0.0 is the same value as 0.0."""
+    return json.dumps([v + 0.0 if isinstance(v, float) else v for v in row])
 
 
 def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: str) -> dict:
@@ -365,7 +433,7 @@ def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: 
         rows = [tuple(points[i * s].params[k] for k in axis.keys) for i in range(len(axis.rows))]
         seen: dict[str, int] = {}
         for i, row in enumerate(rows):
-            token = json.dumps(row)
+            token = _token(row)
             if token in seen:
                 shown = ", ".join(_show(v) for v in row)
                 raise UsageError(f"{name}: {axis.label}: {shown} is listed more than once")

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from sim.cli import main
+from sim.errors import UsageError
 from sim.parallel.sweep import read_part_tables
 from sim.parallel.sweepfile import load_sweep
 from sim.parallel.tasks import plan_tasks
@@ -216,6 +217,14 @@ BAD_FILES = {
         'experiment = "closedloop"\n[params]\nrho = 0.1\n[grid]\nrho = [0.2]\n',
         "rho",
     ),
+    "negative zero duplicates zero": (
+        'experiment = "closedloop"\n[grid]\nrho = [0.0, -0.0]\n',
+        "grid.rho",
+    ),
+    "negative zero duplicates zero in a zip": (
+        'experiment = "closedloop"\n[[zip]]\nrho = [-0.0, 0.0]\nalpha = [0.1, 0.1]\n',
+        "zip#1",
+    ),
     "unknown experiment": ('experiment = "openlop"\n', "experiment"),
     "missing experiment": ("[grid]\nrho = [0.1]\n", "experiment"),
 }
@@ -233,6 +242,56 @@ def test_bad_sweep_file_is_one_line_and_exit_2(case, tmp_path, capsys):
     assert key in err, err
     assert "Traceback" not in err
     assert not (tmp_path / "out").exists()  # nothing written
+
+
+def test_sweep_file_with_a_byte_order_mark(files, tmp_path):
+    """A UTF-8 byte-order mark (as some editors write) is not part of the TOML."""
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + files["small"].read_bytes())
+    sweep, plain = load_sweep(path), load_sweep(files["small"])
+    assert sweep.resolved == plain.resolved and sweep.config_hash() == plain.config_hash()
+
+
+def _grid_file(path: Path, rhos: int, alphas: int) -> Path:
+    rho = ", ".join(f"{-0.99 + 1.98 * i / max(rhos - 1, 1):.6f}" for i in range(rhos))
+    alpha = ", ".join(f"{0.9 * (i + 1) / alphas:.6f}" for i in range(alphas))
+    path.write_text(
+        'experiment = "closedloop"\n[params]\ntrials = 10\ninterface = "oracle"\n'
+        f"[grid]\nrho = [{rho}]\nalpha = [{alpha}]\n"
+    )
+    return path
+
+
+def test_a_grid_beyond_max_points_is_refused_with_its_size_before_planning(tmp_path, capsys):
+    """The grid is counted from its axes first: 101,000 points are refused at once (they
+    would take seconds and hundreds of MB to plan), and --max-points raises the limit."""
+    path = _grid_file(tmp_path / "big.toml", 101, 1000)
+    t0 = time.perf_counter()
+    status = main(["sweep", str(path), "--out", str(tmp_path / "out")])
+    seconds = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1, err
+    assert "101,000 grid points" in err and "--max-points 100,000" in err, err
+    assert seconds < 2.0, f"{seconds:.2f} s to refuse"
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(UsageError, match="1,000 grid points"):
+        load_sweep(_grid_file(tmp_path / "mid.toml", 10, 100), max_points=999)
+    assert len(load_sweep(tmp_path / "mid.toml", max_points=1000).points) == 1000
+
+
+def test_planning_a_large_grid_shows_progress(tmp_path):
+    lines: list[str] = []
+    sweep = load_sweep(_grid_file(tmp_path / "g.toml", 50, 400), log=lines.append)
+    assert len(sweep.points) == 20_000
+    assert lines and "planning 20,000 grid points" in lines[0], lines
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "1.5", "many"])
+def test_bad_max_points(value, files, tmp_path, capsys):
+    args = ["sweep", str(files["small"]), "--out", str(tmp_path / "o"), "--max-points", value]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("composim: error: --max-points") and err.count("\n") == 1, err
 
 
 def test_missing_sweep_file(tmp_path, capsys):
