@@ -32,6 +32,7 @@ import socket
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -753,7 +754,10 @@ def assert_interrupted(run: Started, out: Path, signum, status, seconds, err):
     assert status == EXIT_STATUS[signum], err
     assert seconds < GRACE_S, f"{seconds:.2f} s from the signal to the exit"
     assert "Traceback" not in err, err
-    assert err.strip().splitlines()[-1] in ("composim: interrupted", "composim: terminated")
+    word = "terminated" if signum == signal.SIGTERM else "interrupted"
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith(f"composim: {word}"), err
+    assert sum(line.startswith("composim: ") for line in lines) == 1, err
     assert _status(out) == "incomplete"
     assert not list(out.rglob("*.part")), "a temporary file was left behind"
     time.sleep(0.2)
@@ -798,6 +802,24 @@ def test_interrupt_paper_from_a_terminal(tmp_path):
         seconds = time.monotonic() - t0
         assert_interrupted(run, out, signal.SIGINT, run.proc.returncode, seconds, err)
         assert err.count("composim: interrupted") == 1, err
+
+
+def test_killed_paper_driver_takes_its_workers_with_it(tmp_path):
+    """SIGKILL of `composim paper` (no handler runs): its workers end within moments, also
+    while the dead driver is not yet reaped by its parent (a zombie still answers kill 0)."""
+    out = tmp_path / "paper"
+    with started("paper", "--out", out, "--workers", "2", "--quiet") as run:
+        run.wait_for(lambda: (out / "manifest.json").exists())
+        run.wait_for(lambda: len(_descendants(run.proc.pid)) >= 2, what="the worker processes")
+        time.sleep(0.5)
+        workers = _descendants(run.proc.pid)
+        run.seen |= workers
+        os.kill(run.proc.pid, signal.SIGKILL)  # the driver only, left unreaped
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and [p for p in workers if _alive(p)]:
+            time.sleep(0.05)
+        left = [p for p in workers if _alive(p)]
+        assert not left, f"workers still alive 5 s after the driver was killed: {left}"
 
 
 SWEEP = """\
@@ -858,12 +880,35 @@ def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="sim/sweep.py: an interrupt while the LocalCluster starts leaves distributed's "
-    "atexit close_clusters (AssertionError: Status.init) and forkserver children "
-    "(FileNotFoundError in SemLock._rebuild) printing tracebacks (timing-dependent)",
-)
+LONG_TASKS = """\
+experiment = "closedloop"
+
+[params]
+trials = 1000000
+seed = 5
+interface = "oracle"
+
+[grid]
+rho = [-0.9, 0.9]
+"""  # 2 tasks of a million trials: about half a minute each on a core
+
+
+def test_interrupt_processes_sweep_does_not_wait_for_running_tasks(tmp_path):
+    """Ctrl-C while the workers hold tasks of half a minute: the workers are ended at
+    once (a pool's shutdown would wait for the tasks), exit 130 within about a second."""
+    (tmp_path / "long.toml").write_text(LONG_TASKS)
+    out = tmp_path / "sweep"
+    args = ["sweep", tmp_path / "long.toml", "--out", out, "--chunk-trials", "1000000"]
+    with started(*args, "--executor", "processes", "--workers", "2") as run:
+        run.wait_for(lambda: (out / "manifest.json").exists())
+        # the resource tracker, the forkserver and two workers
+        run.wait_for(lambda: len(_descendants(run.proc.pid)) >= 4, what="the worker processes")
+        time.sleep(1.0)  # the workers hold their tasks
+        status, seconds, err = run.interrupt(signal.SIGINT)
+        assert_interrupted(run, out, signal.SIGINT, status, seconds, err)
+    assert _tasks_done(out) == 0
+
+
 def test_interrupt_dask_sweep_while_the_cluster_starts(sweep_reference, tmp_path):
     """Ctrl-C while the local Dask cluster starts: exit 130, one line, no worker left."""
     out = tmp_path / "sweep"
@@ -875,6 +920,87 @@ def test_interrupt_dask_sweep_while_the_cluster_starts(sweep_reference, tmp_path
         run.wait_for(lambda: len(_descendants(run.proc.pid)) >= 3, what="the cluster")
         status, seconds, err = run.interrupt(signal.SIGINT)
         assert_interrupted(run, out, signal.SIGINT, status, seconds, err)
+
+
+# Moments [s] after the start at which a sweep is interrupted: the imports, the parser, the
+# sweep file, the run directory, the forkserver (or the Dask cluster) and its workers
+# starting, tasks running, the last ones finishing.
+INTERRUPT_MOMENTS_S = {
+    "processes": (0.08, 0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.1, 1.3, 1.6, 2.0),
+    "dask": (0.9, 1.3, 1.7, 2.1, 2.6),
+}
+# How each is signalled, in turn: SIGINT or SIGTERM to composim, SIGINT to its process
+# group (Ctrl-C in a terminal: the workers get it too)
+HOW = ((signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True))
+
+
+def _interrupt_at(moment: float, signum, group: bool, args) -> tuple[Started, int, float, str]:
+    with started(*args) as run:
+        time.sleep(moment)
+        if group:
+            run.seen |= _descendants(run.proc.pid)
+            t0 = time.monotonic()
+            os.killpg(run.proc.pid, signum)
+            _, err = run.proc.communicate(timeout=30)
+            status, seconds = run.proc.returncode, time.monotonic() - t0
+        else:
+            status, seconds, err = run.interrupt(signum)
+        time.sleep(0.2)
+        return run, status, seconds, err
+
+
+def _started_python_only(status: int, err: str) -> bool:
+    """The signal came while the Python interpreter itself started, before the first line
+    of composim ran: CPython was killed before it installs its handler, its site import was
+    cut short, or it was still finding the `sim` package (a traceback of its own frames)."""
+    if status == -signal.SIGINT and not err:
+        return True
+    frames = re.findall(r'^  File "([^"]*)"', err, flags=re.MULTILINE)
+    return "init_import_site" in err or (
+        err.rstrip().endswith("KeyboardInterrupt") and all(f.startswith("<frozen") for f in frames)
+    )
+
+
+def test_interrupt_at_any_moment_is_one_line_and_exit_130(sweep_reference, tmp_path):
+    """SIGINT or SIGTERM at any moment of a sweep on worker processes or Dask: the exit
+    status of the signal, within about a second, one line and no traceback (also not from
+    a worker, the forkserver or the cluster being started), no process left, and a run
+    directory that is incomplete or absent."""
+    runs = []
+    for executor, moments in INTERRUPT_MOMENTS_S.items():
+        for i, moment in enumerate(moments):
+            out = tmp_path / f"{executor}-at{moment}"
+            args = ["sweep", sweep_reference["file"], "--out", out, "--chunk-trials", "1024"]
+            args += ["--executor", executor, "--workers", "2"]
+            runs.append((moment, *HOW[i % len(HOW)], out, args))
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        ended = list(pool.map(lambda r: _interrupt_at(r[0], r[1], r[2], r[4]), runs))
+    problems, interrupted = [], 0
+    for (moment, signum, group, out, args), result in zip(runs, ended, strict=True):
+        run, status, seconds, err = result
+        if status == 0 or _started_python_only(status, err):
+            continue  # finished before the signal, or the signal came before composim did
+        interrupted += 1
+        lines = err.strip().splitlines()
+        word = "terminated" if signum == signal.SIGTERM else "interrupted"
+        ok = (
+            status == EXIT_STATUS[signum]
+            and seconds < GRACE_S
+            and all(line.startswith(("sweep: ", "composim: ")) for line in lines)
+            and sum(line.startswith("composim: ") for line in lines) == 1
+            and lines[-1].startswith(f"composim: {word}")
+            and not (out.exists() and _status(out) != "incomplete")
+            and not list(out.rglob("*.part"))
+            and not [pid for pid in run.seen if _alive(pid)]
+        )
+        if not ok:
+            how = f"{signal.Signals(signum).name}{' to the group' if group else ''}"
+            problems.append(
+                f"{args[7]} at {moment} s ({how}): exit {status} after {seconds:.2f} s: "
+                f"{err[-600:]}"
+            )
+    assert not problems, "\n".join(problems)
+    assert interrupted >= len(runs) // 2, "too few runs were interrupted"
 
 
 # ----------------------------------------------------------------------------- numerics
@@ -1125,7 +1251,7 @@ def test_dask_local_cluster_listens_on_loopback_only(sweep_reference, tmp_path):
         "--workers",
         "2",
         "--chunk-trials",
-        "1024",
+        "24576",  # 4 tasks: the cluster is what is looked at
     ) as run:
         while run.proc.poll() is None:
             pids = {run.proc.pid} | _descendants(run.proc.pid)
@@ -1134,6 +1260,31 @@ def test_dask_local_cluster_listens_on_loopback_only(sweep_reference, tmp_path):
         assert run.proc.returncode == 0, run.proc.stderr.read()
     assert len({pid for pid, _, _ in seen}) >= 3, seen  # scheduler, nannies, workers
     assert all(address in LOOPBACK for _, address, _ in seen), seen
+
+
+def test_dask_local_cluster_refuses_clients_without_its_certificate():
+    """composim's local cluster speaks TLS with mutual authentication under a certificate
+    made for it: another local user can reach its ports but not submit work, neither in
+    plain TCP nor with a certificate of their own. (The HTTP server serves no route.)"""
+    from distributed import Client
+    from distributed.security import Security
+
+    from sim.parallel.executors import start_local_cluster
+
+    cluster = start_local_cluster(1)
+    try:
+        address = cluster.scheduler_address
+        assert address.startswith("tls://127.0.0.1:"), address
+        for intruder in (
+            {"address": address.replace("tls://", "tcp://")},
+            {"address": address, "security": Security.temporary()},
+        ):
+            with pytest.raises((OSError, TimeoutError)):
+                Client(**intruder, timeout="2s")
+        with Client(cluster) as client:  # the cluster's own credentials
+            assert client.submit(sum, [1, 2]).result() == 3
+    finally:
+        cluster.close()
 
 
 def _strace_connections(log: Path) -> list[str]:
@@ -1419,24 +1570,59 @@ def _set_task(d: Path, edit) -> None:
     path.write_text(json.dumps(record))
 
 
-def _symlinked_tasks(d: Path) -> None:
+def _symlinked_folder(d: Path, folder: str) -> None:
+    """`folder` of the run replaced by a link to a folder outside it holding a copy of the
+    run's files and a temporary-looking file that a clean-up would delete."""
     _set_manifest(d, lambda m: None)
     outside = d.parent / "outside"
-    outside.mkdir()
-    shutil.rmtree(d / "tasks")
-    (d / "tasks").symlink_to(outside)
+    shutil.copytree(d / folder, outside)
+    (outside / ".00000.json.x.part").write_text("not composim's\n")
+    shutil.rmtree(d / folder)
+    (d / folder).symlink_to(outside)
+
+
+def _symlinked_file(d: Path, name: str) -> None:
+    """A file of the run replaced by a link to a copy of it outside the run."""
+    _set_manifest(d, lambda m: None)
+    outside = d.parent / "outside-file"
+    shutil.copyfile(d / name, outside)
+    (d / name).unlink()
+    (d / name).symlink_to(outside)
+
+
+def _fifo(d: Path, name: str) -> None:
+    _set_manifest(d, lambda m: None)
+    (d / name).unlink()
+    os.mkfifo(d / name)
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
 
 
 TAMPERED = {
     "file list outside": lambda d: _set_manifest(
         d, lambda m: m.update(files={"../../evil": "0", "/etc/passwd": "0"})
     ),
+    "manifest not an object": lambda d: (d / "manifest.json").write_text("[1, 2]"),
+    "manifest a FIFO": lambda d: _fifo(d, "manifest.json"),
+    "manifest a link outside": lambda d: _symlinked_file(d, "manifest.json"),
     "chunk_trials text": lambda d: _set_manifest(
         d, lambda m: m["sweep"].update(chunk_trials="../x")
     ),
     "chunk_trials zero": lambda d: _set_manifest(d, lambda m: m["sweep"].update(chunk_trials=0)),
     "chunk_trials boolean": lambda d: _set_manifest(
         d, lambda m: m["sweep"].update(chunk_trials=True)
+    ),
+    "chunk_trials huge": lambda d: _set_manifest(
+        d, lambda m: m["sweep"].update(chunk_trials=10**30)
+    ),
+    "trial_parts text": lambda d: _set_manifest(d, lambda m: m["sweep"].update(trial_parts="no")),
+    "resumed not a list": lambda d: _set_manifest(d, lambda m: m.update(resumed={"a": 1})),
+    "timings not a table": lambda d: _set_manifest(d, lambda m: m.update(timings_s=[1])),
+    "config hash not text": lambda d: _set_manifest(
+        d, lambda m: m["sweep"].update(config_hash=[1])
     ),
     "task totals unknown key": lambda d: (
         _set_manifest(d, lambda m: None),
@@ -1450,45 +1636,83 @@ TAMPERED = {
         _set_manifest(d, lambda m: None),
         _set_task(d, lambda r: r["totals"].update(trials=5)),
     ),
-    "tasks symlinked outside": _symlinked_tasks,
+    "task totals negative": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _set_task(d, lambda r: r["totals"].update(collisions=-3)),
+    ),
+    "task totals float": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _set_task(d, lambda r: r["totals"].update(collisions=1.5)),
+    ),
+    "task totals more collisions than trials": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _set_task(d, lambda r: r["totals"].update(collisions=17)),
+    ),
+    "task totals impossible sums": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _set_task(d, lambda r: r["totals"].update(steps_sq_sum=0)),
+    ),
+    "task of another sweep": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _set_task(d, lambda r: r.update(config_hash="0" * 64)),
+    ),
+    "task record not an object": lambda d: (
+        _set_manifest(d, lambda m: None),
+        (d / "tasks" / "00000.json").write_text('"totals"'),
+    ),
+    "task record truncated": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _truncate(d / "tasks" / "00000.json"),
+    ),
+    "task record a FIFO": lambda d: _fifo(d, "tasks/00000.json"),
+    "task record a link outside": lambda d: _symlinked_file(d, "tasks/00000.json"),
+    "trial part truncated": lambda d: (
+        _set_manifest(d, lambda m: None),
+        _truncate(d / "trials" / "part-00001.parquet"),
+    ),
+    "trial part a link outside": lambda d: _symlinked_file(d, "trials/part-00001.parquet"),
+    "results a link outside": lambda d: _symlinked_file(d, "results.csv"),
+    "tasks symlinked outside": lambda d: _symlinked_folder(d, "tasks"),
+    "trials symlinked outside": lambda d: _symlinked_folder(d, "trials"),
 }
-SWEEP_RESUME_BUGS = {  # sweep.py trusts these fields of a run directory it resumes
-    "chunk_trials text": "manifest sweep.chunk_trials is used unchecked: TypeError",
-    "chunk_trials zero": "manifest sweep.chunk_trials is used unchecked: ValueError",
-    "chunk_trials boolean": "manifest sweep.chunk_trials = true runs with chunks of 1 trial",
-    "task totals unknown key": "tasks/<id>.json totals go to ConditionTotals(**totals)",
-    "task totals code": "tasks/<id>.json totals go to ConditionTotals(**totals)",
-    "task totals wrong count": "a task record's totals are summed unchecked: RuntimeError",
-    "tasks symlinked outside": "tasks/ is followed through a symlink out of the run directory",
-}
+# A record that cannot be trusted is computed again: the run then ends as if never tampered.
+RECOMPUTED = {c for c in TAMPERED if c.startswith(("task ", "trial part"))}
 
 
-@pytest.mark.parametrize(
-    "case",
-    [
-        pytest.param(
-            case,
-            marks=pytest.mark.xfail(strict=False, reason=f"sim/sweep.py: {SWEEP_RESUME_BUGS[case]}")
-            if case in SWEEP_RESUME_BUGS
-            else (),
-        )
-        for case in TAMPERED
-    ],
-)
+@pytest.mark.parametrize("case", list(TAMPERED))
 def test_resume_of_a_tampered_sweep_run_is_refused_or_safe(case, tmp_path, capsys):
     """--resume reads a run directory written by anyone: a corrupt or hostile manifest or
-    task record is refused in one line (or ignored), nothing outside the run is touched."""
+    task record is refused in one line or computed again, nothing outside the run is read
+    through a link, written or deleted, and a task computed again gives the true results."""
     path = tmp_path / "s.toml"
     path.write_text(TAMPER_SWEEP)
     out = tmp_path / "run"
     args = ["sweep", path, "--out", out, "--chunk-trials", "16"]
     status, _, err = run_main(capsys, *args)
     assert status == 0, err
+    truth = (out / "results.csv").read_bytes()
     TAMPERED[case](out)
-    outside_before = {p for p in tmp_path.rglob("*") if out not in p.parents and p != out}
+    (out / "results.csv").unlink(missing_ok=True) if case in RECOMPUTED else None
+    outside_before = {
+        p: p.read_bytes() if p.is_file() else None
+        for p in tmp_path.rglob("*")
+        if out not in p.parents and p != out and not p.is_fifo()
+    }
     status, _, err = run_main(capsys, "sweep", path, "--out", out, "--resume")
-    outside_after = {p for p in tmp_path.rglob("*") if out not in p.parents and p != out}
-    ok = (status == 0 or (status == 2 and err.count("\n") == 1)) and "Traceback" not in err
-    ok = ok and outside_after == outside_before and not (out / "pwned").exists()
-    ok = ok and len(list((out / "tasks").glob("*.json"))) <= 4  # the run's own 4 tasks
-    assert ok, (status, err)
+    outside_after = {
+        p: p.read_bytes() if p.is_file() else None
+        for p in tmp_path.rglob("*")
+        if out not in p.parents and p != out and not p.is_fifo()
+    }
+    assert "Traceback" not in err, err
+    assert status == 0 or (status == 2 and err.count("\n") == 1), (status, err)
+    assert outside_after == outside_before, "a file outside the run was touched"
+    assert not (out / "pwned").exists()
+    tasks = out / "tasks"
+    if not tasks.is_symlink():
+        assert len(list(tasks.glob("*.json"))) <= 4  # the run's own 4 tasks
+    if case in RECOMPUTED:
+        assert status == 0, err
+        assert "computing it again" in err or "computing them again" in err, err
+        assert "1 of 4 tasks run" in err, err
+        assert (out / "results.csv").read_bytes() == truth

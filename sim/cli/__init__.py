@@ -8,6 +8,8 @@ one part of `sim` that draws (through `viz`).
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import sys
 
@@ -83,57 +85,175 @@ class Terminated(KeyboardInterrupt):
     """
 
 
-def _on_sigterm(signum, frame):
-    raise Terminated()
+EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+REPEAT_S = 0.25  # [s] between two attempts to raise an interrupt that was swallowed
+_driver: int | None = None  # the process whose main() installed the handlers
+_received: int | None = None  # the first SIGINT or SIGTERM it received
+_reported = False  # the interrupt reached main(): its one line is being written
+
+
+def _on_signal(signum, frame):
+    """SIGINT and SIGTERM: the first one ends the command (KeyboardInterrupt or Terminated).
+
+    From then on the process is ending: further signals are ignored, so that the clean-up
+    (temporary files removed, workers ended) runs to its end, and the noise that libraries
+    make while they are torn down (logging, warnings, exceptions in threads, finalizers
+    and atexit callbacks) is silenced, so the exit is one line.
+    """
+    global _received
+    if os.getpid() != _driver:  # a forked worker before its own signal policy is set
+        if signum == signal.SIGTERM:  # the driver ending it: do so at once
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return
+    for s in EXIT_STATUS:
+        signal.signal(s, signal.SIG_IGN)
+    _received = signum
+    _silence()
+    if hasattr(signal, "setitimer"):
+        signal.signal(signal.SIGALRM, _repeat)
+        signal.setitimer(signal.ITIMER_REAL, REPEAT_S, REPEAT_S)
+    raise _exception(signum)
+
+
+def _exception(signum: int) -> KeyboardInterrupt:
+    return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _repeat(signum, frame):
+    """Raise the interrupt again if it was swallowed: a C extension whose import it cut
+    short may clear it (NumPy registering its types with `abc`), and the command would run
+    on. Nothing is raised while an exception is being handled: that is the clean-up of the
+    interrupt itself (a `finally` or `except` block), which must run to its end."""
+    if _reported:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+    elif sys.exc_info()[1] is None and _received is not None:
+        raise _exception(_received)
+
+
+def _silence() -> None:
+    """Nothing but composim's one line may reach stderr once the command is interrupted."""
+    import warnings
+
+    warnings.simplefilter("ignore")
+    sys.unraisablehook = lambda unraisable: None
+    if "logging" in sys.modules:  # whoever logs has imported it
+        sys.modules["logging"].disable(sys.modules["logging"].CRITICAL)
+    if "threading" in sys.modules:
+        sys.modules["threading"].excepthook = lambda args: None
+
+
+def _install_handlers() -> dict | None:
+    """Install the SIGINT and SIGTERM handlers; returns the previous ones (None: not the
+    main thread, where Python allows no handler: composim embedded in a program)."""
+    global _driver, _received, _reported
+    try:
+        previous = {s: signal.signal(s, _on_signal) for s in EXIT_STATUS}
+    except ValueError:
+        return None
+    _driver, _received, _reported = os.getpid(), None, False
+    return previous
+
+
+def _interrupted(exc: BaseException | None) -> int:
+    """End what the command started, print the one line and return the exit status."""
+    global _reported
+    _reported = True
+    if _received is not None and hasattr(signal, "setitimer"):
+        signal.setitimer(signal.ITIMER_REAL, 0)
+    signum = _received or (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+    if _received is not None:
+        pool = sys.modules.get("sim.parallel.pool")
+        if pool is not None:  # without it no worker process was ever started
+            pool.end_descendants()
+    notes = [n for n in getattr(exc, "__notes__", ()) if isinstance(n, str)]
+    word = "terminated" if signum == signal.SIGTERM else "interrupted"
+    print(_one_line("; ".join([f"composim: {word}", *notes])), file=sys.stderr, flush=True)
+    return EXIT_STATUS[signum]
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `composim` console script; returns the exit status.
 
-    0 on success, 2 on bad input (one line on stderr), 130 on SIGINT, 143 on SIGTERM,
-    1 on an internal failure (a bug: with its traceback).
+    0 on success, 2 on bad input (one line on stderr), 130 on SIGINT, 143 on SIGTERM (one
+    line, at whatever moment the signal comes), 1 on an internal failure (a bug: with its
+    traceback).
     """
+    previous = _install_handlers()  # first: every later moment is covered
     try:
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread (composim embedded in a program): leave signals
-        previous = None
-    try:
-        return _main(argv)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        status = _main(argv)
+    except BaseException as exc:  # an interrupt during the handling of another exception
+        if _received is None and not isinstance(exc, KeyboardInterrupt):
+            raise
+        status = _interrupted(exc)
+    if _received is not None:  # the process is ending: keep the handlers and the silence
+        return EXIT_STATUS[_received]
+    if previous is not None:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return status
 
 
 def _main(argv: list[str] | None) -> int:
-    parser = build_parser()
     try:
+        parser = build_parser()
         args = parser.parse_args(argv)
         if args.command is None:
             parser.print_help(sys.stderr)
             return 2
         _check_paths(args)
-        return _command(args.command)(args)
-    except UsageError as exc:
+        status = _command(args.command)(args)
+    except KeyboardInterrupt as exc:
+        return _interrupted(exc)
+    except BaseException as exc:
+        # An interrupt may surface as another exception: a C extension whose import it cut
+        # short ("ImportError: initialization failed"), a worker that could not start, a
+        # cancelled task. Once a signal came, every way out is the interrupt's.
+        if _received is not None:
+            return _interrupted(exc)
+        return _failure(exc)
+    if _received is not None:  # the signal came while a library swallowed its exception
+        return _interrupted(None)
+    return status
+
+
+def _failure(exc: BaseException) -> int:
+    """The exit status of a command that raised `exc` (no signal involved)."""
+    if isinstance(exc, UsageError):
         print(f"composim: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:
-        if isinstance(exc, Terminated):
-            print("composim: terminated", file=sys.stderr)
-            return 143
-        print("composim: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
+    if isinstance(exc, BrokenPipeError):
         return 0
-    except MemoryError:  # a size the machine cannot hold: say so in one line
+    if isinstance(exc, MemoryError):  # a size the machine cannot hold: say so in one line
         print(
             "composim: error: out of memory; use smaller sizes (--samples, --trials, --reps, "
             "--test-samples, --chunk-trials)",
             file=sys.stderr,
         )
         return 2
-    except Exception:  # an internal failure: say so, with the traceback for a bug report
-        import traceback
+    if not isinstance(exc, Exception):  # SystemExit, GeneratorExit: not ours to report
+        raise exc
+    import traceback
 
-        traceback.print_exc()
-        print("composim: internal error (this is a bug; the traceback is above)", file=sys.stderr)
-        return 1
+    traceback.print_exception(exc)
+    print("composim: internal error (this is a bug; the traceback is above)", file=sys.stderr)
+    return 1
+
+
+def leave(status: int):
+    """Exit the process with `status` (the end of `python -m sim.cli`).
+
+    After a signal the process exits at once, once the exit handlers ran (they end worker
+    processes and remove named semaphores): the interpreter's own shutdown would report
+    death by SIGINT instead of 130 when the interrupt once cut short an exec() of a string
+    (as building every dataclass does), a rule of `python -m` that the script does not have.
+    """
+    if _received is None:
+        sys.exit(status)
+    import atexit
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)

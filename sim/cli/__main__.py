@@ -1,5 +1,5 @@
-import sys
+"""`python -m sim.cli`: the same command line as the `composim` script."""
 
-from sim.cli import main
+from sim.cli import leave, main
 
-sys.exit(main())
+leave(main())

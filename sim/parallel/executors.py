@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from sim.errors import UsageError
-from sim.parallel.pool import abandon, process_pool
+from sim.parallel.pool import abandon, end_descendants, process_pool, start_helpers
 from sim.parallel.tasks import Task, TaskResult, execute_task
 
 IN_FLIGHT_PER_WORKER = 2  # tasks submitted ahead per worker (bounds driver memory)
@@ -24,7 +24,7 @@ MAX_POOL_RESTARTS = 3  # worker-process deaths survived by the processes executo
 
 
 # Preloaded by the forkserver, so that each worker starts with them imported.
-WORKER_MODULES = (
+WORKER_PRELOAD = (
     "sim.parallel.tasks",
     "sim.experiments.closedloop",
     "sim.experiments.openloop",
@@ -66,11 +66,15 @@ def run_tasks(
     executor: Executor,
     on_done: Callable[[Task, TaskResult], None],
     log: Callable[[str], None] = print,
+    client=None,
 ) -> None:
     """Run `tasks` on `executor`, calling `on_done` in this process as each one finishes.
 
     At most IN_FLIGHT_PER_WORKER tasks per worker are submitted ahead, so the results held
     here stay bounded whatever the sweep's size.
+
+    Args:
+        client: For `--scheduler`, the Client of `connect_scheduler` (the caller closes it).
     """
     if executor.kind == "serial":
         for task in tasks:
@@ -78,7 +82,7 @@ def run_tasks(
     elif executor.kind == "processes":
         _run_processes(list(tasks), executor.workers, on_done, log)
     elif executor.kind == "dask":
-        _run_dask(iter(tasks), executor, on_done)
+        _run_dask(iter(tasks), executor, on_done, client)
     else:
         raise ValueError(f"unknown executor '{executor.kind}'")
 
@@ -89,7 +93,7 @@ def _mp_context():
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
         # workers fork from a server that has numpy, scipy and composim imported already
-        ctx.set_forkserver_preload(list(WORKER_MODULES))
+        ctx.set_forkserver_preload(list(WORKER_PRELOAD))
         return ctx
     return multiprocessing.get_context("spawn")
 
@@ -140,30 +144,53 @@ def _run_processes(tasks: list[Task], workers: int, on_done, log) -> None:
             log(f"sweep: a worker process died; restarting the pool ({len(queue)} tasks left)")
 
 
-def start_local_cluster(workers: int):
-    """A Dask LocalCluster of `workers` single-threaded processes, on loopback only.
+SCHEDULER_TIMEOUT_S = 10.0  # [s] to reach a --scheduler and hear its handshake
+ABANDON_WAIT_S = 0.5  # [s] at most for the local cluster's event loop to stop
 
-    Scheduler, nannies and workers bind 127.0.0.1; the scheduler's HTTP server (the
-    dashboard, which needs bokeh) takes a free port on 127.0.0.1 instead of 8787.
-    """
+
+def cluster_settings() -> dict:
+    """The Dask settings of composim's local cluster, in force while it runs (a worker it
+    restarts starts as the first ones did)."""
     import multiprocessing
-
-    import dask
-    from distributed import LocalCluster
 
     settings = {
         # Nannies export MALLOC_TRIM_THRESHOLD_=65536 to their workers by default, which
         # turns every large numpy temporary into an mmap/munmap pair: ~1.6x slower batches.
         "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+        "distributed.scheduler.http.routes": [],
+        "distributed.worker.http.routes": [],
     }
     if "forkserver" in multiprocessing.get_all_start_methods():
         settings["distributed.worker.multiprocessing-method"] = "forkserver"
+    return settings
+
+
+def start_local_cluster(workers: int, *, secure: bool = True):
+    """A Dask LocalCluster of `workers` single-threaded processes, on loopback only.
+
+    Scheduler, nannies and workers bind 127.0.0.1. With `secure` (composim's own cluster)
+    they speak TLS with mutual authentication under a self-signed certificate made for this
+    cluster, held in memory and handed to the workers only: another user of the machine can
+    reach the ports but cannot submit work. The HTTP servers serve no routes (no dashboard,
+    no metrics), on a free port instead of 8787.
+    """
+    import dask
+    from distributed import LocalCluster
+
+    settings = cluster_settings()
+    security = {}
+    if secure:
+        from distributed.security import Security
+
+        security = {"security": Security.temporary(), "protocol": "tls://"}
     with dask.config.set(settings):
         if "forkserver" in settings.values():
             from distributed.utils import get_mp_context
 
             # workers fork from a server with distributed and composim imported (~1 s each)
-            get_mp_context().set_forkserver_preload(["distributed", *WORKER_MODULES])
+            context = get_mp_context()
+            context.set_forkserver_preload(["distributed", *WORKER_PRELOAD])
+            start_helpers(context)
         return LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -171,49 +198,135 @@ def start_local_cluster(workers: int):
             host="127.0.0.1",
             dashboard_address="127.0.0.1:0",
             worker_dashboard_address=None,
+            **security,
         )
 
 
-def _run_dask(tasks, executor: Executor, on_done) -> None:
+def connect_scheduler(address: str):
+    """A Dask Client of the scheduler at `address`, reached within SCHEDULER_TIMEOUT_S.
+
+    A refused connection is reported at once, and a listener that never answers
+    distributed's handshake (which has no timeout of its own) within the bound.
+
+    Raises:
+        UsageError: one line naming the address and why it cannot be reached.
+    """
+    import asyncio
+    import socket
+
+    from distributed import Client
+    from distributed.comm import connect
+    from distributed.security import Security
+
+    host, _, port = address.split("://", 1)[1].rpartition(":")
+
+    def refuse(why: str):
+        raise UsageError(f"--scheduler: cannot connect to {address} ({why})")
+
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), SCHEDULER_TIMEOUT_S).close()
+    except OSError as exc:
+        refuse(exc.strerror or str(exc) or type(exc).__name__)
+
+    async def handshake():
+        args = Security().get_connection_args("client")
+        comm = await connect(address, timeout=SCHEDULER_TIMEOUT_S, **args)
+        await comm.close()
+
+    try:
+        asyncio.run(asyncio.wait_for(handshake(), SCHEDULER_TIMEOUT_S))
+    except TimeoutError:
+        refuse(f"no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s")
+    except OSError as exc:
+        refuse(str(exc) or type(exc).__name__)
+    try:
+        return Client(address, timeout=f"{SCHEDULER_TIMEOUT_S}s")
+    except (OSError, TimeoutError) as exc:
+        refuse(str(exc) or type(exc).__name__)
+
+
+def abandon_dask() -> None:
+    """End composim's Dask local cluster now, without its orderly close (after Ctrl-C or
+    SIGTERM: the close takes seconds and logs the tasks it cancels).
+
+    Its nannies are marked closing (so that none starts its worker again), its processes
+    are ended, its event loop is stopped and briefly waited for (a worker being started in
+    its threads meanwhile is ended with the rest), and the cluster is marked so that
+    distributed's exit handler does not close it again.
+    """
+    from distributed.core import Status
+    from distributed.deploy.spec import SpecCluster
+
+    clusters = list(SpecCluster._instances)
+    for cluster in clusters:
+        cluster.shutdown_on_close = False  # read by distributed's atexit close_clusters
+        for nanny in list(getattr(cluster, "workers", {}).values()):
+            nanny.status = Status.closing  # read by Nanny._on_worker_exit before a restart
+    end_descendants()
+    for cluster in clusters:
+        thread = getattr(getattr(cluster, "_loop_runner", None), "_loop_thread", None)
+        loop = getattr(getattr(cluster, "loop", None), "asyncio_loop", None)
+        if loop is not None and thread is not None and thread.is_alive():
+            loop.call_soon_threadsafe(loop.stop)
+            thread.join(timeout=ABANDON_WAIT_S)
+    end_descendants()
+
+
+def _run_dask(tasks, executor: Executor, on_done, client=None) -> None:
+    import dask
+
+    if client is not None or executor.scheduler is not None:
+        _dask_tasks(tasks, executor, on_done, client)
+        return
+    with dask.config.set(cluster_settings()):
+        _dask_tasks(tasks, executor, on_done, None)
+
+
+def _dask_tasks(tasks, executor: Executor, on_done, client) -> None:
     import uuid
 
     from distributed import Client, as_completed
 
     cluster = None
+    own_client = client is None
     try:
-        if executor.scheduler is None:
+        if client is None and executor.scheduler is not None:
+            client = connect_scheduler(executor.scheduler)
+        elif client is None:
             cluster = start_local_cluster(executor.workers)
             client = Client(cluster)
-        else:
-            try:
-                client = Client(executor.scheduler, timeout="20s")
-            except (OSError, TimeoutError) as exc:
-                raise UsageError(
-                    f"--scheduler: cannot connect to {executor.scheduler} ({exc})"
-                ) from None
-        try:
-            slots = IN_FLIGHT_PER_WORKER * max(1, sum(client.nthreads().values()))
-            token = uuid.uuid4().hex[:12]
-            pending: dict[str, Task] = {}
+        slots = IN_FLIGHT_PER_WORKER * max(1, sum(client.nthreads().values()))
+        token = uuid.uuid4().hex[:12]
+        pending: dict[str, Task] = {}
 
-            def submit(task: Task):
-                key = f"composim-sweep-{token}-{task.task_id}"
-                pending[key] = task
-                return client.submit(execute_task, task, key=key, pure=False)
+        def submit(task: Task):
+            key = f"composim-sweep-{token}-{task.task_id}"
+            pending[key] = task
+            return client.submit(execute_task, task, key=key, pure=False)
 
-            # with_results: results are gathered in the background while on_done writes
-            completed = as_completed(
-                [submit(t) for t in itertools.islice(tasks, slots)], with_results=True
-            )
-            for future, result in completed:
-                task = pending.pop(future.key)
-                future.release()
-                on_done(task, result)
-                following = next(tasks, None)
-                if following is not None:
-                    completed.add(submit(following))
-        finally:
-            client.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
+        # with_results: results are gathered in the background while on_done writes
+        completed = as_completed(
+            [submit(t) for t in itertools.islice(tasks, slots)], with_results=True
+        )
+        for future, result in completed:
+            task = pending.pop(future.key)
+            future.release()
+            on_done(task, result)
+            following = next(tasks, None)
+            if following is not None:
+                completed.add(submit(following))
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM
+        if executor.scheduler is None:
+            abandon_dask()
+        raise
+    except BaseException:
+        _close(client if own_client else None, cluster)
+        raise
+    _close(client if own_client else None, cluster)
+
+
+def _close(client, cluster) -> None:
+    if client is not None:
+        client.close()
+    if cluster is not None:
+        cluster.close()

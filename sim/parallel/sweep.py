@@ -9,8 +9,11 @@ they run on an executor of `sim.parallel.executors`.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
+import os
+import stat
 import sys
 import time
 from collections.abc import Callable
@@ -19,13 +22,16 @@ from pathlib import Path
 
 from sim.engines import DEFAULT_CHUNK_TRIALS
 from sim.errors import UsageError
+from sim.experiments.parameters import MAX_TRIALS
 from sim.io.rundir import MANIFEST, RunDirectory, atomic_write_bytes, atomic_write_text
-from sim.parallel.executors import Executor, run_tasks
+from sim.parallel.executors import Executor, connect_scheduler, run_tasks
 from sim.parallel.sweepfile import Sweep
 from sim.parallel.tasks import (
     Task,
     TaskResult,
+    check_record,
     parquet_bytes,
+    part_columns,
     plan_tasks,
     result_row,
     results_table,
@@ -88,13 +94,35 @@ def _clock(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+MANIFEST_MAX_BYTES = 256 << 20  # a manifest lists a hash per part: ~100 bytes each
+RECORD_MAX_BYTES = 4 << 20  # a task record is a few hundred bytes (a row: a few kB)
+WRITTEN = ("config.toml", "results.csv", "results.parquet")  # files a resume (re)writes
+
+
 class _ResumedDirectory(RunDirectory):
     """A sweep's run directory opened again for --resume (its manifest read back)."""
 
-    def __init__(self, path: Path):  # deliberately not RunDirectory.__init__: keep the files
+    def __init__(self, path: Path, manifest: dict):  # not RunDirectory.__init__: keep files
         self.path = Path(path)
         self.files = []
-        self.manifest = json.loads((self.path / MANIFEST).read_text())
+        self.manifest = manifest
+
+
+def read_member(path: Path, limit: int) -> bytes:
+    """The bytes of a regular file of a run directory, never through a symbolic link.
+
+    Raises:
+        OSError: a link (ELOOP), not a regular file (a FIFO is never waited on), larger
+            than `limit` bytes, or unreadable.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(f.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+        if info.st_size > limit:
+            raise OSError(errno.EFBIG, f"larger than {limit} bytes", str(path))
+        return f.read(limit + 1)
 
 
 @dataclass(frozen=True)
@@ -108,7 +136,51 @@ class SweepOutcome:
     path: Path
 
 
-def open_run(
+@dataclass(frozen=True)
+class RunPlan:
+    """A run directory checked, before anything is written (see `check_run`).
+
+    Attributes:
+        out: The run directory.
+        chunk_trials: Closed-loop trials per task in force.
+        trial_parts: Whether per-trial parts are written.
+        manifest: The manifest read back for --resume (validated), else None (a new run).
+        force: Replace an existing run directory.
+    """
+
+    out: Path
+    chunk_trials: int
+    trial_parts: bool
+    manifest: dict | None = None
+    force: bool = False
+
+    def open(self, sweep: Sweep) -> RunDirectory:
+        """Create the run directory, or mark the resumed one incomplete again."""
+        if self.manifest is not None:
+            run = _ResumedDirectory(self.out, self.manifest)
+            run.manifest["status"] = "incomplete"
+            run.manifest["end_time"] = None
+            run.manifest.setdefault("resumed", []).append({"argv": sys.argv[1:], "time": _now()})
+            run._write_manifest()
+            return run
+        head = {k: sweep.resolved[k] for k in ("experiment", "params", "grid")}
+        run = RunDirectory(self.out, command="sweep", config=head, force=self.force)
+        run.write_text("config.toml", sweep.config_toml())
+        params, grid = sweep.resolved["params"], sweep.resolved["grid"]
+        run.manifest["seed"] = params.get("seed", grid.get("seed"))
+        run.manifest["sweep"] = {
+            "file": str(sweep.path),
+            "config_hash": sweep.config_hash(),
+            "experiment": sweep.experiment,
+            "points": len(sweep.points),
+            "chunk_trials": self.chunk_trials,
+            "trial_parts": self.trial_parts,
+        }
+        run._write_manifest()
+        return run
+
+
+def check_run(
     sweep: Sweep,
     out: Path,
     *,
@@ -116,11 +188,14 @@ def open_run(
     force: bool,
     chunk_trials: int | None,
     no_trials: bool = False,
-) -> tuple[RunDirectory, int, bool]:
-    """Create the run directory, or reopen it for --resume (same sweep, same version).
+) -> RunPlan:
+    """Check the run directory to create, or the one to resume (same sweep, same version),
+    writing nothing.
 
-    Returns:
-        (run directory, chunk_trials in force, whether per-trial parts are written).
+    Raises:
+        UsageError: one line: an existing directory without --resume or --force, or, for
+            --resume, a directory that is not this sweep's run, a damaged manifest, or a
+            folder or file of the run that is a link or of the wrong type.
     """
     out = Path(out)
     if resume and force:
@@ -131,65 +206,93 @@ def open_run(
                 f"run directory '{out}' already exists "
                 "(use --resume to continue it or --force to replace it)"
             )
-        return _reopen(sweep, out, chunk_trials, no_trials)
+        return _check_resume(sweep, out, chunk_trials, no_trials)
     chunk = DEFAULT_CHUNK_TRIALS if chunk_trials is None else chunk_trials
-    head = {k: sweep.resolved[k] for k in ("experiment", "params", "grid")}
-    run = RunDirectory(out, command="sweep", config=head, force=force)
-    run.write_text("config.toml", sweep.config_toml())
-    run.manifest["seed"] = sweep.resolved["params"].get("seed", sweep.resolved["grid"].get("seed"))
-    run.manifest["sweep"] = {
-        "file": str(sweep.path),
-        "config_hash": sweep.config_hash(),
-        "experiment": sweep.experiment,
-        "points": len(sweep.points),
-        "chunk_trials": chunk,
-        "trial_parts": not no_trials,
-    }
-    run._write_manifest()
-    return run, chunk, not no_trials
+    return RunPlan(out, chunk, not no_trials, force=force)
 
 
-def _reopen(
-    sweep: Sweep, out: Path, chunk_trials: int | None, no_trials: bool
-) -> tuple[RunDirectory, int, bool]:
-    """The run directory of an earlier run of the same sweep and version, for --resume."""
+def _check_resume(sweep: Sweep, out: Path, chunk_trials: int | None, no_trials: bool) -> RunPlan:
+    """The plan of resuming `out`: its manifest read back and validated."""
     from sim import __version__
 
     try:
-        run = _ResumedDirectory(out)
-        manifest = run.manifest
+        manifest = json.loads(read_member(out / MANIFEST, MANIFEST_MAX_BYTES))
         command = manifest["command"]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, RecursionError, KeyError, TypeError):
         raise UsageError(
             f"--resume: '{out}' is not a sweep's run directory (no readable manifest)"
         ) from None
     if command != "sweep" or not isinstance(manifest.get("sweep"), dict):
-        raise UsageError(f"--resume: '{out}' holds a '{command}' run, not a sweep")
-    stored_hash, digest = manifest["sweep"].get("config_hash", ""), sweep.config_hash()
+        raise UsageError(f"--resume: '{out}' holds a {_shown(command)} run, not a sweep")
     if manifest.get("version") != __version__:
         raise UsageError(
-            f"--resume: '{out}' was written by composim {manifest.get('version')}, "
+            f"--resume: '{out}' was written by composim {_shown(manifest.get('version'))}, "
             f"this is {__version__} (use --force to start over)"
         )
+    stored_hash, digest = manifest["sweep"].get("config_hash"), sweep.config_hash()
     if stored_hash != digest:
+        shown = stored_hash[:12] if isinstance(stored_hash, str) else _shown(stored_hash)
         raise UsageError(
             f"--resume: '{out}' was made from a different sweep (config hash "
-            f"{stored_hash[:12]}, {sweep.path} has {digest[:12]}; use --force to start over)"
+            f"{shown}, {sweep.path} has {digest[:12]}; use --force to start over)"
         )
-    stored_chunk = manifest["sweep"]["chunk_trials"]
+    stored_chunk, parts = _check_manifest(out, manifest)
     if chunk_trials is not None and chunk_trials != stored_chunk:
         raise UsageError(
             f"--chunk-trials: {chunk_trials} differs from the run's {stored_chunk} "
             "(its tasks would not match; omit --chunk-trials to resume)"
         )
-    parts = manifest["sweep"].get("trial_parts", True)
     if no_trials and parts:
         raise UsageError("--no-trials: the run being resumed writes per-trial parts")
-    manifest["status"] = "incomplete"
-    manifest["end_time"] = None
-    manifest.setdefault("resumed", []).append({"argv": sys.argv[1:], "time": _now()})
-    run._write_manifest()
-    return run, stored_chunk, parts
+    _check_members(out)
+    return RunPlan(out, stored_chunk, parts, manifest=manifest)
+
+
+def _shown(value) -> str:
+    return f"'{value}'" if isinstance(value, str) else json.dumps(value)[:40]
+
+
+def _check_manifest(out: Path, manifest: dict) -> tuple[int, bool]:
+    """(chunk_trials, trial_parts) of a resumed run's manifest, each field of it that a
+    resume uses checked; refuses a damaged one in one line."""
+
+    def damaged(field: str, expected: str):
+        raise UsageError(
+            f"--resume: '{out / MANIFEST}' is damaged ({field}: expected {expected}); "
+            "use --force to start over"
+        )
+
+    chunk = manifest["sweep"].get("chunk_trials")
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and 1 <= chunk <= MAX_TRIALS):
+        damaged("sweep.chunk_trials", f"an integer in [1, {MAX_TRIALS}]")
+    parts = manifest["sweep"].get("trial_parts", True)
+    if not isinstance(parts, bool):
+        damaged("sweep.trial_parts", "true or false")
+    if not isinstance(manifest.get("resumed", []), list):
+        damaged("resumed", "a list")
+    if not isinstance(manifest.get("timings_s", {}), dict):
+        damaged("timings_s", "a table")
+    return chunk, parts
+
+
+def _check_members(out: Path) -> None:
+    """The folders and files that a resume reads, writes or removes are the run's own: a
+    real folder or regular file (or absent), never a link that would lead out of it."""
+    for name, folder in [("tasks", True), ("trials", True), (MANIFEST, False)] + [
+        (n, False) for n in WRITTEN
+    ]:
+        try:
+            mode = os.lstat(out / name).st_mode
+        except FileNotFoundError:
+            continue
+        if stat.S_ISLNK(mode):
+            raise UsageError(
+                f"--resume: '{out / name}' is a symbolic link; a run directory's files must "
+                "be its own (refusing to follow it out of the run)"
+            )
+        if (folder and not stat.S_ISDIR(mode)) or (not folder and not stat.S_ISREG(mode)):
+            kind = "folder" if folder else "regular file"
+            raise UsageError(f"--resume: '{out / name}' is not a {kind}")
 
 
 def _now() -> str:
@@ -198,27 +301,100 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
-def _finished_records(run: RunDirectory, tasks: list[Task]) -> dict[str, dict]:
-    """Records of the tasks a previous run finished (its task file, and part if needed)."""
-    for folder in ("tasks", "trials"):  # temporary files of writes cut short
-        for leftover in (run.path / folder).glob(".*.part"):
-            with contextlib.suppress(FileNotFoundError):
-                leftover.unlink()
-    done = {}
+def _finished_records(
+    sweep: Sweep, run: RunDirectory, tasks: list[Task], log: Callable[[str], None]
+) -> dict[str, dict]:
+    """Records of the tasks a previous run finished, each validated (`check_record`) with
+    its part; a record that fails is reported and its task computed again.
+
+    Only the run's own folders are read (`_check_members`), and no link is followed.
+    """
+    remove_partial_writes(run.path)
+    digest = sweep.config_hash()
+    columns = part_columns(sweep) if any(t.with_trials for t in tasks) else []
+    done: dict[str, dict] = {}
+    corrupt: list[str] = []
     for task in tasks:
         path = run.path / "tasks" / f"{task.task_id}.json"
+        if task.with_trials:
+            _make_room(run.path / "trials" / f"part-{task.task_id}.parquet")
+        if _make_room(path):
+            corrupt.append(f"tasks/{task.task_id}.json: a link or special file (removed)")
+            continue
         try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
+            record = json.loads(read_member(path, RECORD_MAX_BYTES))
+        except FileNotFoundError:
             continue
-        expected = (task.task_id, task.point, task.first_trial, task.trials)
-        if tuple(record.get(k) for k in ("task", "point", "first_trial", "trials")) != expected:
-            continue
-        part = run.path / "trials" / f"part-{task.task_id}.parquet"
-        if task.with_trials and not part.is_file():
-            continue
-        done[task.task_id] = record
+        except (OSError, ValueError, RecursionError):
+            why = "not a readable JSON file"
+        else:
+            why = check_record(task, sweep.points[task.point], record, digest)
+            if why is None and task.with_trials:
+                part = run.path / "trials" / f"part-{task.task_id}.parquet"
+                why = _check_part(part, task, columns)
+        if why is None:
+            done[task.task_id] = record
+        else:
+            corrupt.append(f"tasks/{task.task_id}.json: {why}")
+    if corrupt:
+        more = f" and {len(corrupt) - 1} more" if len(corrupt) > 1 else ""
+        log(
+            f"sweep: {len(corrupt)} finished task{'s' if len(corrupt) > 1 else ''} cannot be "
+            f"trusted ({corrupt[0]}{more}); computing {'them' if more else 'it'} again"
+        )
     return done
+
+
+def remove_partial_writes(path: Path) -> None:
+    """Remove the temporary files of writes cut short in a sweep's run directory: any in
+    `tasks/` and `trials/`, and those of the files the run writes at its top (atomic writes
+    name them `.<name>.<random>.part`). A link among them is removed, never followed."""
+    own = tuple(f".{name}." for name in (MANIFEST, *WRITTEN))
+    for folder, prefixes in (("tasks", (".",)), ("trials", (".",)), ("", own)):
+        with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+            for entry in os.scandir(path / folder):
+                if entry.name.startswith(prefixes) and entry.name.endswith(".part"):
+                    with contextlib.suppress(OSError):
+                        os.unlink(entry.path)
+
+
+def _make_room(path: Path) -> bool:
+    """Remove a link, FIFO or other special file where a task writes a file (the link
+    itself, never what it leads to), so that the task's new file takes its place; returns
+    whether one was removed. A folder there is refused."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return False
+    if stat.S_ISDIR(mode):
+        raise UsageError(f"--resume: '{path}' is a folder, where a task writes a file")
+    if stat.S_ISREG(mode):
+        return False
+    os.unlink(path)
+    return True
+
+
+def _check_part(path: Path, task: Task, columns: list[str]) -> str | None:
+    """Why a task's trial part cannot be trusted (missing, a link, not its Parquet), or None."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return "its trial part is missing"
+    except OSError:
+        return "its trial part is not a regular file"
+    try:
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                return "its trial part is not a regular file"
+            meta = pq.read_metadata(pa.PythonFile(f, mode="r"))
+    except (OSError, ValueError, pa.ArrowException):
+        return "its trial part is not a readable Parquet file"
+    if meta.num_rows != task.trials or meta.schema.names != columns:
+        return "its trial part does not hold the task's trials"
+    return None
 
 
 def run_sweep(
@@ -234,17 +410,51 @@ def run_sweep(
 ) -> SweepOutcome:
     """Run (or resume) a sweep into the run directory `out`; returns its rows in grid order.
 
+    The run directory is checked first, then a `--scheduler` is reached, and only then is
+    anything written: bad input or an unreachable scheduler leaves no directory behind.
+
     Args:
         chunk_trials: Closed-loop trials per task (default DEFAULT_CHUNK_TRIALS, or on
             resume the run's own).
         no_trials: Write no per-trial parts; tasks then send back only their totals.
     """
     t0 = time.perf_counter()
-    run, chunk, parts = open_run(
+    plan = check_run(
         sweep, out, resume=resume, force=force, chunk_trials=chunk_trials, no_trials=no_trials
     )
-    tasks = plan_tasks(sweep, chunk, with_trials=parts)
-    done = _finished_records(run, tasks) if resume else {}
+    client = connect_scheduler(executor.scheduler) if executor.scheduler else None
+    try:
+        return _run(sweep, plan, executor, client, log, t0)
+    finally:
+        if client is not None:
+            with contextlib.suppress(Exception):  # closing is best effort after a failure
+                client.close()
+
+
+def _run(sweep, plan: RunPlan, executor, client, log, t0) -> SweepOutcome:
+    run = plan.open(sweep)
+    tasks = plan_tasks(sweep, plan.chunk_trials, with_trials=plan.trial_parts)
+    finished = [0]  # tasks finished, for the note of a run cut short
+    try:
+        rows, reused = _run_tasks(sweep, run, plan, tasks, executor, client, log, finished)
+        _write_results(run, rows, tasks, time.perf_counter() - t0)
+    except UsageError:
+        raise
+    except BaseException as exc:  # a failure or an interrupt: what is finished stays finished
+        # a signal can come between a temporary file's creation and the write's own clean-up
+        remove_partial_writes(run.path)
+        exc.add_note(
+            f"{run.path} keeps {finished[0]} of {len(tasks)} tasks finished (rerun with --resume)"
+        )
+        raise
+    return SweepOutcome(rows, len(tasks), reused, time.perf_counter() - t0, run.path)
+
+
+def _run_tasks(sweep, run, plan, tasks, executor, client, log, finished) -> tuple[list, int]:
+    """The rows of every grid point, running the tasks not finished yet; and how many
+    finished tasks were reused."""
+    done = _finished_records(sweep, run, tasks, log) if plan.manifest is not None else {}
+    finished[0] = len(done)
     records: dict[int, list[dict]] = {p.index: [] for p in sweep.points}
     for task in tasks:
         if task.task_id in done:
@@ -252,23 +462,15 @@ def run_sweep(
     todo = [t for t in tasks if t.task_id not in done]
     log(
         f"sweep: {len(sweep.points)} grid points, {len(tasks)} tasks"
-        + (f" ({len(done)} already done)" if resume else "")
+        + (f" ({len(done)} already done)" if plan.manifest is not None else "")
         + f", executor {executor.describe()}, into {run.path}"
     )
     run.manifest["sweep"]["executor"] = executor.describe()
     run._write_manifest()
-    on_done = _TaskWriter(sweep, run, records, _progress(sweep, tasks, done))
-    try:
-        if todo:
-            run_tasks(todo, executor, on_done, log)
-    except UsageError:
-        raise
-    except BaseException:  # a failure or an interrupt: what is finished stays finished
-        log(f"sweep: stopped; {run.path} keeps the finished tasks (rerun with --resume)")
-        raise
-    rows = [result_row(sweep, p, records[p.index]) for p in sweep.points]
-    _write_results(run, rows, tasks, time.perf_counter() - t0)
-    return SweepOutcome(rows, len(tasks), len(done), time.perf_counter() - t0, run.path)
+    on_done = _TaskWriter(sweep, run, records, _progress(sweep, tasks, done), finished)
+    if todo:
+        run_tasks(todo, executor, on_done, log, client)
+    return [result_row(sweep, p, records[p.index]) for p in sweep.points], len(done)
 
 
 def _work(sweep: Sweep):
@@ -284,11 +486,17 @@ def _progress(sweep: Sweep, tasks: list[Task], done: dict) -> Progress:
 
 
 class _TaskWriter:
-    """Persists each finished task (its part, then its record) as the executor reports it."""
+    """Persists each finished task (its part, then its record) as the executor reports it.
 
-    def __init__(self, sweep: Sweep, run: RunDirectory, records: dict, progress: Progress):
+    A record carries the sweep's config hash, so that a resume can tell it from a record of
+    another sweep (`check_record`).
+    """
+
+    def __init__(self, sweep, run: RunDirectory, records: dict, progress: Progress, finished):
         self.sweep, self.run, self.records, self.progress = sweep, run, records, progress
         self.work = _work(sweep)
+        self.config_hash = sweep.config_hash()
+        self.finished = finished  # [count] of the tasks finished, shared with the caller
 
     def __call__(self, task: Task, result: TaskResult) -> None:
         from sim import __version__
@@ -303,10 +511,11 @@ class _TaskWriter:
             atomic_write_bytes(
                 self.run.path / "trials" / f"part-{task.task_id}.parquet", parquet_bytes(table)
             )
-        text = json.dumps(result.record)
+        text = json.dumps({**result.record, "config_hash": self.config_hash})
         atomic_write_text(self.run.path / "tasks" / f"{task.task_id}.json", text)
         # keep what was written, so a fresh and a resumed run aggregate the same values
         self.records[task.point].append(json.loads(text))
+        self.finished[0] += 1
         self.progress.update(self.work(task))
 
 

@@ -114,6 +114,77 @@ def execute_task(task: Task) -> TaskResult:
     return TaskResult(record=record, outcomes=outcomes, version=__version__)
 
 
+TOTALS_FIELDS = tuple(ConditionTotals.__dataclass_fields__)
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_scalar(value) -> bool:
+    return value is None or isinstance(value, bool | int | float | str)
+
+
+def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str | None:
+    """Why a task record read back from a run directory cannot be trusted, or None.
+
+    A record must be the one this task of this sweep writes: same task, grid point and
+    trial range, the sweep's config hash, and results of the right shape. Closed-loop
+    totals are non-negative integers that a set of `task.trials` trials of at most
+    `max_steps` steps can have; open-loop and calibration rows are one row of plain values
+    whose parameters are the grid point's.
+    """
+    if not isinstance(record, dict):
+        return "not a JSON object"
+    expected = (task.task_id, task.point, task.first_trial, task.trials, config_hash)
+    keys = ("task", "point", "first_trial", "trials", "config_hash")
+    for key, value in zip(keys, expected, strict=True):
+        if record.get(key) != value or type(record.get(key)) is not type(value):
+            return f"its {key} is not this sweep's task's"
+    if task.experiment == "closedloop":
+        return _check_totals(task, record.get("totals"))
+    return _check_rows(point, record.get("rows"))
+
+
+def _check_totals(task: Task, totals) -> str | None:
+    if not isinstance(totals, dict) or set(totals) != set(TOTALS_FIELDS):
+        return f"totals: expected the fields {', '.join(TOTALS_FIELDS)}"
+    bad = [k for k in TOTALS_FIELDS if not _is_count(totals[k])]
+    if bad:
+        return f"totals.{bad[0]}: not a non-negative integer"
+    t = ConditionTotals(**totals)
+    n, top = task.trials, task.config.scenario.max_steps
+    consistent = (
+        t.trials == n
+        and max(t.collisions, t.swept_collisions, t.timeouts) <= n
+        and t.steps_sum <= n * top
+        and t.stop_steps_sum <= t.steps_sum
+        and t.steps_sum >= t.timeouts * top
+        # integers in [0, top]: sum^2 <= n sum(x^2) (Cauchy-Schwarz) and sum(x^2) <= top sum
+        and t.stop_steps_sum**2 <= n * t.stop_steps_sq_sum <= n * top * t.stop_steps_sum
+        and t.steps_sum**2 <= n * t.steps_sq_sum <= n * top * t.steps_sum
+    )
+    if not consistent:
+        return f"totals: not the counts of {n} trials of at most {top} steps"
+    return None
+
+
+def _check_rows(point: GridPoint, rows) -> str | None:
+    if not (isinstance(rows, list) and len(rows) == 1 and isinstance(rows[0], dict)):
+        return "rows: expected one row"
+    (row,) = rows
+    for key, value in row.items():
+        nested = isinstance(value, dict) and all(
+            isinstance(k, str) and _is_scalar(v) for k, v in value.items()
+        )
+        if not isinstance(key, str) or not (_is_scalar(value) or nested):
+            return f"rows: '{key}' is not a plain value"
+    for key, value in point.params.items():
+        if key in row and row[key] != value:
+            return f"rows: its {key} is not the grid point's"
+    return None
+
+
 def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict:
     """The tidy row of a grid point: its parameters, then the experiment's result columns."""
     if sweep.experiment == "closedloop":
@@ -132,6 +203,20 @@ def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict
     row = dict(point.params)
     row.update({k: v for k, v in result.items() if k not in row})
     return row
+
+
+TRIAL_COLUMNS = (
+    "rho",
+    "interface",
+    "alpha",
+    "trial",
+    "collided",
+    "swept_collided",
+    "first_collision_step",
+    "stop_steps",
+    "completion_time_s",
+    "timed_out",
+)
 
 
 def trial_part(sweep: Sweep, task: Task, outcomes: TrialOutcomes):
@@ -166,6 +251,12 @@ def trial_part(sweep: Sweep, task: Task, outcomes: TrialOutcomes):
         if key not in columns:
             columns[key] = constant(key, point.params[key])
     return pa.table(columns)
+
+
+def part_columns(sweep: Sweep) -> list[str]:
+    """The column names of every trial part of a closed-loop sweep, in order."""
+    fixed = [*TRIAL_COLUMNS]
+    return fixed + [k for k in sweep.varying if k not in fixed]
 
 
 def parquet_bytes(table) -> bytes:

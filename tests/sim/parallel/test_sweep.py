@@ -11,6 +11,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -317,6 +318,53 @@ def test_bad_sweep_options(options, files, tmp_path, capsys):
     assert err.startswith("composim: error: ") and err.count("\n") == 1, err
 
 
+def _closed_port() -> int:
+    """A loopback port that nothing listens on (it was free an instant ago)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_unreachable_scheduler_is_refused_at_once_and_writes_nothing(files, tmp_path, capsys):
+    """Nothing listens: one line within moments, and no run directory, so that the same
+    command run again once the scheduler is up does not find an incomplete one."""
+    out = tmp_path / "out"
+    address = f"tcp://127.0.0.1:{_closed_port()}"
+    args = ["sweep", str(files["small"]), "--out", str(out), "--executor", "dask"]
+    t0 = time.perf_counter()
+    status = main([*args, "--scheduler", address])
+    seconds = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1, err
+    assert f"--scheduler: cannot connect to {address}" in err, err
+    assert seconds < 3.0, f"{seconds:.1f} s to refuse"
+    assert not out.exists()
+
+
+def test_a_scheduler_that_never_answers_is_refused_within_the_bound(
+    files, tmp_path, capsys, monkeypatch
+):
+    """A listener that accepts but never speaks (distributed's handshake has no timeout of
+    its own): refused when the bound expires, nothing written."""
+    import sim.parallel.executors as executors
+
+    monkeypatch.setattr(executors, "SCHEDULER_TIMEOUT_S", 1.0)
+    out = tmp_path / "out"
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        address = f"tcp://127.0.0.1:{listener.getsockname()[1]}"
+        args = ["sweep", str(files["small"]), "--out", str(out), "--executor", "dask"]
+        t0 = time.perf_counter()
+        status = main([*args, "--scheduler", address])
+        seconds = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1, err
+    assert "no Dask scheduler answered within 1 s" in err, err
+    assert seconds < 5.0, f"{seconds:.1f} s to refuse"
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- results
 
 
@@ -454,6 +502,35 @@ def test_existing_directory_and_different_sweep_are_refused(reference, files, tm
     assert (reference["out"] / "results.csv").read_bytes() == before
 
 
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda r: r["rows"][0].update(rho=0.123),  # another grid point's row
+        lambda r: r.update(rows=[{"rho": -0.9, "coverage": [1, [2]]}]),  # not plain values
+        lambda r: r.update(rows=[]),
+        lambda r: r.update(rows=[[1.0] * 10] * 4000),
+    ],
+    ids=["other point", "nested lists", "no row", "deep list"],
+)
+def test_resume_recomputes_a_tampered_openloop_row(edit, tmp_path, capsys):
+    path = tmp_path / "ol.toml"
+    path.write_text(
+        'experiment = "openloop"\n[params]\nsamples = 500\ninterface = "oracle"\n'
+        "[grid]\nrho = [-0.9, 0.3]\n"
+    )
+    out = tmp_path / "run"
+    assert main(["sweep", str(path), "--out", str(out)]) == 0
+    truth = (out / "results.csv").read_bytes()
+    record = json.loads((out / "tasks" / "00000.json").read_text())
+    edit(record)
+    (out / "tasks" / "00000.json").write_text(json.dumps(record))
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "cannot be trusted (tasks/00000.json: rows" in err and "1 of 2 tasks run" in err, err
+    assert (out / "results.csv").read_bytes() == truth
+
+
 def test_killed_driver_then_resume_equals_an_uninterrupted_run(files, long_reference, tmp_path):
     out = tmp_path / "killed"
     args = ("sweep", files["long"], "--out", out, "--chunk-trials", 1024)
@@ -485,7 +562,7 @@ def test_dask_worker_killed_mid_run_is_survived(files, long_reference, tmp_path)
 
     from sim.parallel.executors import start_local_cluster
 
-    cluster = start_local_cluster(2)
+    cluster = start_local_cluster(2, secure=False)  # a cluster of the user's own, over TCP
     try:
         # nothing of the cluster listens beyond loopback
         me = psutil.Process()
