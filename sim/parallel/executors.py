@@ -205,44 +205,44 @@ def start_local_cluster(workers: int, *, secure: bool = True):
 def connect_scheduler(address: str):
     """A Dask Client of the scheduler at `address`, reached within SCHEDULER_TIMEOUT_S.
 
-    A refused connection is reported at once, and a listener that never answers
-    distributed's handshake (which has no timeout of its own) within the bound.
+    A refused connection is reported at once (distributed would retry it until its
+    timeout), and a listener that never answers distributed's handshake (which has no
+    timeout of its own) when the bound expires. One deadline covers every step.
 
     Raises:
         UsageError: one line naming the address and why it cannot be reached.
     """
     import asyncio
     import socket
+    import time
 
     from distributed import Client
     from distributed.comm import connect
     from distributed.security import Security
 
     host, _, port = address.split("://", 1)[1].rpartition(":")
+    deadline = time.monotonic() + SCHEDULER_TIMEOUT_S
+
+    def left() -> float:
+        return max(deadline - time.monotonic(), 0.01)
 
     def refuse(why: str):
-        raise UsageError(f"--scheduler: cannot connect to {address} ({why})")
+        raise UsageError(f"--scheduler: cannot connect to {address} ({why})") from None
 
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), SCHEDULER_TIMEOUT_S).close()
-    except OSError as exc:
-        refuse(exc.strerror or str(exc) or type(exc).__name__)
+    silent = f"no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s"
 
     async def handshake():
-        args = Security().get_connection_args("client")
-        comm = await connect(address, timeout=SCHEDULER_TIMEOUT_S, **args)
+        comm = await connect(address, timeout=left(), **Security().get_connection_args("client"))
         await comm.close()
 
     try:
-        asyncio.run(asyncio.wait_for(handshake(), SCHEDULER_TIMEOUT_S))
+        socket.create_connection((host.strip("[]"), int(port)), left()).close()
+        asyncio.run(asyncio.wait_for(handshake(), left()))
+        return Client(address, timeout=left())
     except TimeoutError:
-        refuse(f"no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s")
+        refuse(silent)
     except OSError as exc:
-        refuse(str(exc) or type(exc).__name__)
-    try:
-        return Client(address, timeout=f"{SCHEDULER_TIMEOUT_S}s")
-    except (OSError, TimeoutError) as exc:
-        refuse(str(exc) or type(exc).__name__)
+        refuse(exc.strerror or str(exc) or type(exc).__name__)
 
 
 def abandon_dask() -> None:
