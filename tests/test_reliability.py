@@ -880,6 +880,41 @@ def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
 
 
+SWALLOWING = """\
+import os, signal, sys, threading, time
+import sim.cli as cli
+
+cli._install_handlers()
+threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()
+t0, swallowed = time.monotonic(), None
+
+def work():
+    while time.monotonic() - t0 < 3:
+        sum(range(1000))
+
+for attempt in range(2):
+    try:
+        work()
+    except KeyboardInterrupt:
+        if swallowed is None:  # as a C extension whose import the signal cut short can
+            swallowed = time.monotonic()
+            continue
+        print(f"{time.monotonic() - swallowed:.3f}")
+        sys.exit(0)
+sys.exit(1)
+"""
+
+
+def test_a_swallowed_interrupt_is_raised_again():
+    """An interrupt that library code swallows (NumPy's import clears it when it lands in
+    the registration of its types) is raised again moments later: the command stops."""
+    proc = subprocess.run(
+        [sys.executable, "-c", SWALLOWING], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert proc.returncode == 0, f"never raised again: {proc.stderr[-500:]}"
+    assert float(proc.stdout) < GRACE_S
+
+
 LONG_TASKS = """\
 experiment = "closedloop"
 

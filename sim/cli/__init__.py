@@ -8,10 +8,10 @@ one part of `sim` that draws (through `viz`).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
 import sys
+import weakref
 
 from sim.errors import UsageError
 
@@ -77,18 +77,23 @@ def _one_line(message: str) -> str:
     )
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (exit status 143).
+class Interrupted(KeyboardInterrupt):
+    """SIGINT (Ctrl-C) as composim raises it (exit status 130).
 
     Temporary files are removed, worker processes are ended, and the run directory's
     manifest keeps "status": "incomplete".
     """
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (exit status 143)."""
+
+
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
-REPEAT_S = 0.25  # [s] between two attempts to raise an interrupt that was swallowed
+REPEAT_S = 0.25  # [s] between two checks that the interrupt was not swallowed
 _driver: int | None = None  # the process whose main() installed the handlers
 _received: int | None = None  # the first SIGINT or SIGTERM it received
+_raised = None  # weak reference to the exception it raised
 _reported = False  # the interrupt reached main(): its one line is being written
 
 
@@ -117,17 +122,21 @@ def _on_signal(signum, frame):
 
 
 def _exception(signum: int) -> KeyboardInterrupt:
-    return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    """The exception of `signum`, remembered (weakly) to tell whether it was swallowed."""
+    global _raised
+    exc = Terminated() if signum == signal.SIGTERM else Interrupted()
+    _raised = weakref.ref(exc)
+    return exc
 
 
 def _repeat(signum, frame):
     """Raise the interrupt again if it was swallowed: a C extension whose import it cut
     short may clear it (NumPy registering its types with `abc`), and the command would run
-    on. Nothing is raised while an exception is being handled: that is the clean-up of the
-    interrupt itself (a `finally` or `except` block), which must run to its end."""
+    on. While the exception exists, it is on its way to main() (the clean-up on its path
+    runs undisturbed); once main() has it, the checks stop."""
     if _reported:
         signal.setitimer(signal.ITIMER_REAL, 0)
-    elif sys.exc_info()[1] is None and _received is not None:
+    elif _received is not None and (_raised is None or _raised() is None):
         raise _exception(_received)
 
 
@@ -238,22 +247,3 @@ def _failure(exc: BaseException) -> int:
     traceback.print_exception(exc)
     print("composim: internal error (this is a bug; the traceback is above)", file=sys.stderr)
     return 1
-
-
-def leave(status: int):
-    """Exit the process with `status` (the end of `python -m sim.cli`).
-
-    After a signal the process exits at once, once the exit handlers ran (they end worker
-    processes and remove named semaphores): the interpreter's own shutdown would report
-    death by SIGINT instead of 130 when the interrupt once cut short an exec() of a string
-    (as building every dataclass does), a rule of `python -m` that the script does not have.
-    """
-    if _received is None:
-        sys.exit(status)
-    import atexit
-
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(status)

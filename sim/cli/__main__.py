@@ -1,5 +1,7 @@
 """`python -m sim.cli`: the same command line as the `composim` script."""
 
-from sim.cli import leave, main
+import sys
 
-leave(main())
+from sim.cli import main
+
+sys.exit(main())
