@@ -1,4 +1,8 @@
-"""The closed-loop engines: one step rule (`step`), two physics (`batch`, `world`)."""
+"""The closed-loop engines: one step rule (`step`), two physics (`batch`, `world`).
+
+The batch engine runs the rule in NumPy (`batch`) or, where it applies, compiled
+(`compiled`, `kernel`); `run` chooses.
+"""
 
 from sim.engines.run import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch, run_world_batch, step_rule
 

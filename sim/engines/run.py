@@ -2,15 +2,24 @@
 
 Trials are processed in chunks (bounded memory); every condition of a batch reuses the
 chunk's draws, so all conditions see the same worlds and the same errors.
+
+Engines: "batch" (the vectorised engine: compiled where `sim.engines.compiled` applies and
+pays, NumPy otherwise) and "pymunk" (the reference world, one trial at a time), which the
+command line offers, and two that tests and benchmarks name to force a path of the batch
+engine: "numpy" (the NumPy statement of the rule for every condition) and "compiled"
+(compiled for every condition it applies to, whatever the batch size).
 """
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from collections.abc import Callable, Sequence
 
 from estimators.laws import TemporalDependence, make_error_law
 from planners import CrossingController
 from sim.engines.batch import run_chunk
+from sim.engines.compiled import COMPILE_WORTH, CompiledConditions
 from sim.engines.step import StepRule
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import TrialOutcomes
@@ -18,7 +27,8 @@ from sim.model.randomness import TRIAL_BLOCK, TrialDraws
 from sim.model.scenario import CrossingScenario
 
 DEFAULT_CHUNK_TRIALS = 32 * TRIAL_BLOCK  # trials per chunk [trials]
-ENGINES = ("batch", "pymunk")
+ENGINES = ("batch", "pymunk")  # the command line's engines
+BATCH_PATHS = ("numpy", "compiled")  # paths of the batch engine, forced (tests, benchmarks)
 
 
 def step_rule(
@@ -44,14 +54,30 @@ def step_rule(
 
 
 def chunk_engine(engine: str) -> Callable[[TrialDraws, StepRule, CrossingScenario], TrialOutcomes]:
-    """The function that runs one chunk under one condition: "batch" or "pymunk"."""
-    if engine == "batch":
+    """The function that runs one chunk under one condition: "batch" (in NumPy) or "pymunk"."""
+    if engine in ("batch", "numpy"):
         return run_chunk
     if engine == "pymunk":
         from sim.engines.world import run_world_chunk  # pymunk is only needed by this engine
 
         return run_world_chunk
     raise ValueError(f"unknown engine '{engine}'; valid: {', '.join(ENGINES)}")
+
+
+def batch_engine(
+    engine: str, rules: Sequence[StepRule], scenario: CrossingScenario, trial_conditions: int
+) -> Callable[[TrialDraws], list[TrialOutcomes]]:
+    """The function that runs one chunk under every rule (see the module docstring)."""
+    if engine in ("batch", "compiled", "numpy"):
+        worth = trial_conditions >= COMPILE_WORTH or "sim.engines.kernel" in sys.modules
+        compiled = engine == "compiled" or (engine == "batch" and worth and _has_numba())
+        return CompiledConditions(list(rules), scenario, compiled=compiled)
+    run_one = chunk_engine(engine)
+    return lambda draws: [run_one(draws, rule, scenario) for rule in rules]
+
+
+def _has_numba() -> bool:
+    return importlib.util.find_spec("numba") is not None
 
 
 def run_batch(
@@ -76,11 +102,13 @@ def run_batch(
 
     Returns one TrialOutcomes per condition, in the order given. The result depends neither
     on `chunk_trials` nor on `engine` ("batch", vectorised, or "pymunk", the reference world
-    one trial at a time): both run the same step rule and agree bit for bit.
+    one trial at a time; "numpy" or "compiled" force a path of the batch engine): all run
+    the same step rule and agree bit for bit.
     """
     if chunk_trials < 1:
         raise ValueError("chunk_trials must be at least 1")
-    run_one = chunk_engine(engine)
+    if engine not in (*ENGINES, *BATCH_PATHS):
+        raise ValueError(f"unknown engine '{engine}'; valid: {', '.join(ENGINES)}")
     model = dict(
         seed=seed,
         sigma_p=sigma_p,
@@ -93,12 +121,13 @@ def run_batch(
         temporal_phi=temporal_phi,
     )
     rules = [step_rule(c, **model) for c in conditions]
+    run_chunk_of = batch_engine(engine, rules, scenario, trials * len(rules))
     parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
     stop = first_trial + trials
     for start in range(first_trial, stop, chunk_trials):
         draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
-        for i, rule in enumerate(rules):
-            parts[i].append(run_one(draws, rule, scenario))
+        for i, outcomes in enumerate(run_chunk_of(draws)):
+            parts[i].append(outcomes)
         if on_chunk is not None:
             on_chunk(draws.n_trials)
     return [TrialOutcomes.concatenate(p) for p in parts]

@@ -5,7 +5,9 @@ sense (the estimators observe with this step's errors), plan (the planner's go/s
 and contact. The rule and the bookkeeping of outcomes are here; an engine supplies only the
 `Physics`: who moves the bodies and who reports contact. The batch engine moves arrays of
 trials with NumPy (`sim.engines.batch`), the reference engine one trial's pymunk bodies
-(`sim.engines.world`).
+(`sim.engines.world`). For the batch engine's common conditions, `sim.engines.compiled`
+runs this same rule as compiled code, equal to it trial by trial (its docstring says when
+and why); this function stays the statement of the rule and the reference.
 """
 
 from __future__ import annotations
@@ -84,8 +86,9 @@ class Draws(Protocol):
     n_trials: int
     obstacle_speed: np.ndarray
 
-    def normals(self, step: int) -> np.ndarray:
-        """Standard normals (z1, z2) of every trial of the set at `step`, shape (2, n)."""
+    def normals(self, step: int, trials: np.ndarray | None = None) -> np.ndarray:
+        """Standard normals (z1, z2) at `step` of every trial of the set, shape (2, n), or
+        of `trials` (sorted indices into the set), shape (2, len(trials))."""
 
 
 def run_trials(
@@ -122,8 +125,8 @@ def run_trials(
         if idx.size == 0:
             break
         x, y = physics.positions()
-        z = draws.normals(k)
-        latent = rule.temporal.advance(latent, z if idx.size == n else z[:, idx])
+        z = draws.normals(k, None if idx.size == n else idx)
+        latent = rule.temporal.advance(latent, z)
         e_p, e_v = rule.law.from_standard_normals(latent[0], latent[1])
         y_hat, v_hat = y + e_p, v[idx] + e_v
         tau, prediction, risk, go = rule.controller.plan(rule.interface, x, y_hat, v_hat)

@@ -96,8 +96,8 @@ class OneTrial:
         self.obstacle_y0 = draws.obstacle_y0[j : j + 1]
         self.obstacle_speed = draws.obstacle_speed[j : j + 1]
 
-    def normals(self, step: int) -> np.ndarray:
-        return self.draws.normals(step)[:, self.j : self.j + 1]
+    def normals(self, step: int, trials=None) -> np.ndarray:
+        return self.draws.normals(step, np.array([self.j]))
 
 
 def run_world_trial(draws, rule: StepRule, scenario: CrossingScenario, on_step=None):

@@ -53,52 +53,95 @@ def calibration_normals(seed: int, n_cal: int) -> np.ndarray:
     return standard_normal_pairs(generator(seed, Stream.CALIBRATION), n_cal)
 
 
+class BlockNormals:
+    """The per-step standard normals of one block of trials, drawn lazily in step order.
+
+    The block's stream gives its worlds first, then step after step the (2, TRIAL_BLOCK)
+    normals (z1 of every trial, then z2). A Generator's normals do not depend on how a
+    run of them is split into calls, so drawing steps [a, b) then [b, c) gives what one
+    draw of [a, c) gives: only the steps some trial of the block still needs are drawn,
+    straight into one buffer (no per-step copies).
+    """
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.steps = 0  # steps drawn so far
+        self._z = np.empty((0, 2, TRIAL_BLOCK))
+
+    def upto(self, steps: int) -> np.ndarray:
+        """The normals of steps [0, steps) at least, shape (>= steps, 2, TRIAL_BLOCK)."""
+        if steps > self.steps:
+            if steps > self._z.shape[0]:
+                grown = np.empty((max(steps, 2 * self._z.shape[0]), 2, TRIAL_BLOCK))
+                grown[: self.steps] = self._z[: self.steps]
+                self._z = grown
+            self.rng.standard_normal(out=self._z[self.steps : steps])
+            self.steps = steps
+        return self._z
+
+
 class TrialDraws:
     """The worlds and per-step standard normals of trials [start, stop).
 
-    Normals are drawn lazily, in slabs of `slab_steps` steps per block, so a batch only
-    pays for the steps its longest trial needs. Each block's stream is consumed in the same
-    order whatever range of trials is asked for, so trial i always sees the same numbers.
+    Each block's stream is consumed in the same order whatever range of trials is asked
+    for, and whichever steps are asked for first, so trial i always sees the same numbers.
+    Normals are drawn lazily per block (`BlockNormals`): a block whose trials have all
+    ended draws no further steps.
 
     Attributes:
         start, stop: Trial index range.
         obstacle_y0: Obstacle start positions y0 ~ U[y_min, y_max] [m], shape (n,).
         obstacle_speed: Obstacle speeds v ~ U[v_min, v_max] [m/s], shape (n,).
+        blocks: The normals of each block the range touches, in block order.
+        offset: Position of trial `start` within the first block.
     """
 
-    slab_steps = 16
+    ahead = 8  # steps drawn at a time when a whole range asks for one step [steps]
 
     def __init__(self, seed: int, start: int, stop: int, scenario) -> None:
         if not 0 <= start <= stop:
             raise ValueError(f"bad trial range [{start}, {stop})")
         self.start, self.stop = start, stop
         first, last = start // TRIAL_BLOCK, -(-stop // TRIAL_BLOCK)
-        self._offset = start - first * TRIAL_BLOCK
-        self._rngs = [generator(seed, Stream.TRIALS, b) for b in range(first, last)]
+        self.offset = start - first * TRIAL_BLOCK
+        rngs = [generator(seed, Stream.TRIALS, b) for b in range(first, last)]
         y0, v = [], []
-        for rng in self._rngs:
+        for rng in rngs:
             y0.append(rng.uniform(scenario.obstacle_y_min, scenario.obstacle_y_max, TRIAL_BLOCK))
             v.append(
                 rng.uniform(scenario.obstacle_speed_min, scenario.obstacle_speed_max, TRIAL_BLOCK)
             )
         n = stop - start
-        sl = slice(self._offset, self._offset + n)
+        sl = slice(self.offset, self.offset + n)
         self.obstacle_y0 = np.concatenate(y0)[sl] if y0 else np.empty(0)
         self.obstacle_speed = np.concatenate(v)[sl] if v else np.empty(0)
-        self._slabs: list[np.ndarray] = []  # (slab_steps, 2, n) each, in step order
+        self.blocks = [BlockNormals(rng) for rng in rngs]
 
     @property
     def n_trials(self) -> int:
         return self.stop - self.start
 
-    def normals(self, step: int) -> np.ndarray:
-        """Standard normals (z1, z2) of every trial at `step`, shape (2, n)."""
-        slab, within = divmod(step, self.slab_steps)
-        while slab >= len(self._slabs):
-            self._slabs.append(
-                np.concatenate(
-                    [rng.standard_normal((self.slab_steps, 2, TRIAL_BLOCK)) for rng in self._rngs],
-                    axis=2,
-                )[:, :, self._offset : self._offset + self.n_trials]
-            )
-        return self._slabs[slab][within]
+    def block_range(self, b: int) -> tuple[int, int]:
+        """Trials of block b in this range: [i0, i1) as indices into the range."""
+        i0 = max(b * TRIAL_BLOCK - self.offset, 0)
+        i1 = min((b + 1) * TRIAL_BLOCK - self.offset, self.n_trials)
+        return i0, i1
+
+    def normals(self, step: int, trials: np.ndarray | None = None) -> np.ndarray:
+        """Standard normals (z1, z2) at `step` of every trial, or of `trials` (sorted indices
+        into the range): shape (2, n) or (2, len(trials))."""
+        if trials is None:
+            wanted = range(len(self.blocks))
+        else:
+            wanted = np.unique((np.asarray(trials) + self.offset) // TRIAL_BLOCK).tolist()
+        parts = [_UNUSED] * len(self.blocks)
+        for b in wanted:
+            block = self.blocks[b]
+            if block.steps <= step:
+                block.upto(step + self.ahead)
+            parts[b] = block.upto(step + 1)[step]
+        z = np.concatenate(parts, axis=1)[:, self.offset : self.offset + self.n_trials]
+        return z if trials is None else z[:, trials]
+
+
+_UNUSED = np.zeros((2, TRIAL_BLOCK))  # stands for a block none of the asked trials is in

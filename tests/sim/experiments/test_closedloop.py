@@ -82,10 +82,13 @@ def test_pymunk_world_agrees_with_batch_engine_on_every_trial():
         }
         results = {key: f.result() for key, f in futures.items()}
     for seed, conditions in WORLD_CASES.items():
-        reference = batch(conditions, WORLD_TRIALS, seed=seed)
-        for i, condition in enumerate(conditions):
-            pymunk_run = TrialOutcomes.concatenate([results[seed, 0][i], results[seed, half][i]])
-            assert_same(reference[i], pymunk_run, f"seed {seed}, {condition}")
+        for path in ("numpy", "compiled"):  # both paths of the batch engine
+            reference = batch(conditions, WORLD_TRIALS, seed=seed, engine=path)
+            for i, condition in enumerate(conditions):
+                pymunk_run = TrialOutcomes.concatenate(
+                    [results[seed, 0][i], results[seed, half][i]]
+                )
+                assert_same(reference[i], pymunk_run, f"seed {seed}, {condition}, {path}")
     # The comparison covers collided trials, not just clean runs (swept-only collisions:
     # tests/sim/experiments/test_trial.py::test_replay_equals_batch_on_swept_only_collisions).
     assert sum(int(o.collided.sum()) for o in batch(WORLD_CASES[20260719], WORLD_TRIALS)) > 0
@@ -95,10 +98,12 @@ def test_engines_agree_on_timeouts():
     """With max_steps = 33 most stopping trials time out: both engines agree on those too."""
     scenario = dataclasses.replace(PAPER_SCENARIO, max_steps=33)
     conditions = [Condition(0.9, "independence", 0.05), Condition(-0.9, "robust", 0.05)]
-    reference = batch(conditions, 300, seed=8, scenario=scenario)
-    assert reference[1].timed_out.any()
-    for a, b in zip(reference, world(conditions, 300, seed=8, scenario=scenario), strict=True):
-        assert_same(a, b, "timeouts")
+    pymunk_run = world(conditions, 300, seed=8, scenario=scenario)
+    for path in ("numpy", "compiled"):
+        reference = batch(conditions, 300, seed=8, scenario=scenario, engine=path)
+        assert reference[1].timed_out.any()
+        for a, b in zip(reference, pymunk_run, strict=True):
+            assert_same(a, b, f"timeouts, {path}")
 
 
 # ----------------------------------------------------------------------------- randomness
