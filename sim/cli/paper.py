@@ -2,7 +2,8 @@
 
 The experiments come from `sim.experiments.paper.compute`; this module writes what they
 return: results.json, the tables and the report (`sim.report`), the per-trial Parquet, the
-figures (rendered in the worker pool while the rest is written) and the recordings (viz).
+figures and the recordings (viz; rendered and recorded in the worker pool while the rest is
+written).
 """
 
 from __future__ import annotations
@@ -97,22 +98,33 @@ def write_results(paper: PaperRun, run: RunDirectory, log: StageLog) -> None:
     log.done("parquet", timings["parquet"], "trials.parquet")
 
 
-def write_recordings(paper: PaperRun, run: RunDirectory) -> int:
-    """The batch recordings and those of the instructive trials; returns how many."""
+def record_files(paths: dict[str, str], config: PaperConfig, results: dict, replays: dict) -> int:
+    """Write the batch recordings and those of the instructive trials to `paths` (key ->
+    file); returns how many (a worker-process job: rerun is imported where it runs)."""
     from viz.recordings.batch import record_closedloop, record_openloop
     from viz.recordings.trial import record_trial
 
-    config, results = paper.config, paper.results
-    names = recording_names(results)
-    record_openloop(run.file(names["openloop"]), config.openloop(), results["openloop"])
-    run.add(names["openloop"])
+    record_openloop(Path(paths["openloop"]), config.openloop(), results["openloop"])
     for key, suite in (("closedloop", config.closedloop()), ("sensitivity", config.sensitivity())):
-        record_closedloop(run.file(names[key]), suite, results[key]["rows"])
-        run.add(names[key])
-    for key, replay in paper.replays.items():
-        record_trial(run.file(names[key]), replay)
-        run.add(names[key])
-    return 3 + len(paper.replays)
+        record_closedloop(Path(paths[key]), suite, results[key]["rows"])
+    for key, replay in replays.items():
+        record_trial(Path(paths[key]), replay)
+    return 3 + len(replays)
+
+
+def render_paper_figures(results: dict) -> dict[str, bytes]:
+    """The paper's figures: name -> PNG bytes (a worker-process job: matplotlib loads, and
+    its fonts and caches warm up, once for the whole set)."""
+    from viz.figures.paper import render_figures
+
+    return render_figures(results)
+
+
+def render_extension_figures(results: dict) -> dict[str, bytes]:
+    """The extension studies' figures: name -> PNG bytes (a worker-process job)."""
+    from viz.figures.extensions import render_extension_figures as render
+
+    return render(results["extensions"], results)
 
 
 def run_paper(
@@ -126,30 +138,37 @@ def run_paper(
 ) -> PaperRun:
     """Run the reproduction into the run directory `run`; the caller calls `run.finish()`.
 
-    Results do not depend on `workers`. Stage timings go to the manifest.
+    The experiments' jobs, then the figures and the recordings, run in the worker pool
+    while this process writes the results, tables, report and trials.parquet. Results do
+    not depend on `workers`. Stage timings (a stage's jobs' wall times, summed) go to the
+    manifest.
     """
-    from viz.figures.extensions import render_extension_figures
-    from viz.figures.paper import render_figures
-
     log = log or StageLog(quiet=True)
     executor = worker_pool(workers)
     try:
         paper = compute(config, executor, log)
-        figures = [("figures", "", executor.submit(timed, render_figures, paper.results))]
+        results = paper.results
+        # the longest job first: the extension figures, then the paper's, then recordings
+        figures = []
         if extension_figures:
-            job = executor.submit(
-                timed, render_extension_figures, paper.results["extensions"], paper.results
-            )
+            job = executor.submit(timed, render_extension_figures, results)
             figures.append(("extension figures", f"{EXTENSIONS_DIR}/", job))
-        write_results(paper, run, log)
+        figures.insert(0, ("figures", "", executor.submit(timed, render_paper_figures, results)))
+        names = recording_names(results) if recordings else {}
+        job = None
         if recordings:
-            t0 = time.perf_counter()
-            written = write_recordings(paper, run)
-            paper.timings["recordings"] = time.perf_counter() - t0
+            paths = {key: str(run.file(name)) for key, name in names.items()}
+            job = executor.submit(timed, record_files, paths, config, results, paper.replays)
+        write_results(paper, run, log)
+        if job is not None:
+            log.start("recordings")
+            written, paper.timings["recordings"] = job.result()
+            for name in names.values():
+                run.add(name)
             log.done("recordings", paper.timings["recordings"], f"{written} recordings")
-        for stage, folder, job in figures:
+        for stage, folder, figure_job in figures:
             log.start(stage)
-            pngs, paper.timings[stage] = job.result()
+            pngs, paper.timings[stage] = figure_job.result()
             for name, data in pngs.items():
                 run.write_bytes(f"{folder}{name}", data)
             log.done(stage, paper.timings[stage], ", ".join(pngs))

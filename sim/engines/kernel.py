@@ -186,11 +186,14 @@ def _advance_block(
     return running
 
 
-def _compile():
+def compile_cached(function, signature: str):
+    """`function` compiled by numba for `signature`, cached on disk when numba finds a
+    writable cache directory (else compiled in memory: numba then raises RuntimeError
+    "no locator available" when asked to cache)."""
     try:
-        return numba.njit(_SIGNATURE, cache=True, **_OPTIONS)(_advance_block)
-    except RuntimeError:  # no writable cache directory: compile in memory
-        return numba.njit(_SIGNATURE, **_OPTIONS)(_advance_block)
+        return numba.njit(signature, cache=True, **_OPTIONS)(function)
+    except RuntimeError:
+        return numba.njit(signature, **_OPTIONS)(function)
 
 
-advance_block = _compile()
+advance_block = compile_cached(_advance_block, _SIGNATURE)

@@ -128,6 +128,7 @@ def run_batch(
         draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
         for i, outcomes in enumerate(run_chunk_of(draws)):
             parts[i].append(outcomes)
+        draws.release()
         if on_chunk is not None:
             on_chunk(draws.n_trials)
     return [TrialOutcomes.concatenate(p) for p in parts]

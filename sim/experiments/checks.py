@@ -8,7 +8,6 @@ interface's spread and the finite joint calibration study.
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
 from scipy.special import ndtri
 
 from estimators import GaussianErrorLaw, MarginalReport, make_interface
@@ -67,6 +66,8 @@ def empirical_calibration_spread(n_cal: int, level: float) -> dict:
     The fitted composed variance is s_true^2 X / (n_cal - 1) with X ~ chi2(n_cal - 1), so
     its coverage is 2 Phi(z_c sqrt(X / (n_cal - 1))) - 1 whatever rho is.
     """
+    from scipy import stats  # slow to import (~0.4 s): only the checks that need it load it
+
     df = n_cal - 1
     z = metrics.central_quantile(level)
     law = stats.chi2(df)
@@ -93,6 +94,8 @@ def exact_fraction_within(n_cal: int, level: float, tolerance: float) -> float:
     hi = min(level + tolerance, 1.0)
     r_lo = float(ndtri(0.5 * (1 + lo))) / z
     r_hi = float(ndtri(0.5 * (1 + hi))) / z if hi < 1 else np.inf
+    from scipy import stats
+
     law = stats.chi2(df)
     return float(law.cdf(r_hi**2 * df) - law.cdf(r_lo**2 * df))
 

@@ -160,11 +160,16 @@ def condition_row(condition: Condition, outcomes: TrialOutcomes, dt: float) -> d
     }
 
 
-def closedloop_document(config: ClosedLoopConfig, result: ClosedLoopResult) -> dict:
-    rows = [
+def closedloop_rows(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict]:
+    """The JSON rows of every condition, in the config's order."""
+    return [
         condition_row(c, o, config.scenario.dt)
         for c, o in zip(result.conditions, result.outcomes, strict=True)
     ]
+
+
+def closedloop_document(config: ClosedLoopConfig, result: ClosedLoopResult) -> dict:
+    rows = closedloop_rows(config, result)
     return {"config": config.as_dict(), "rows": rows, "comparisons": comparisons(config, result)}
 
 
@@ -224,31 +229,36 @@ def outcome_dict(outcomes: TrialOutcomes, i: int, dt: float) -> dict:
 
 
 def trials_table(config: ClosedLoopConfig, result: ClosedLoopResult):
-    """One row per trial x condition, as a pyarrow Table."""
+    """One row per trial x condition, as a pyarrow Table.
+
+    The interface column is dictionary-encoded, built from its codes (names in order of
+    first appearance), never from a Python list of one string per row.
+    """
     import pyarrow as pa
 
     n = config.trials
-    parts = []
-    for c, o in zip(result.conditions, result.outcomes, strict=True):
-        parts.append(
-            {
-                "rho": np.full(n, c.rho),
-                "interface": np.full(n, c.interface, dtype=object),
-                "alpha": np.full(n, c.alpha),
-                "trial": np.arange(n, dtype=np.int64),
-                "collided": o.collided,
-                "swept_collided": o.swept_collided,
-                "first_collision_step": o.first_collision_step,
-                "stop_steps": o.stop_steps,
-                "completion_time_s": o.completion_time_s(config.scenario.dt),
-                "timed_out": o.timed_out,
-            }
-        )
-    columns = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    columns["interface"] = pa.array(
-        columns["interface"].tolist(), type=pa.dictionary(pa.int32(), pa.string())
+    pairs = list(zip(result.conditions, result.outcomes, strict=True))
+    names = list(dict.fromkeys(c.interface for c, _ in pairs))
+    codes = np.repeat(np.array([names.index(c.interface) for c, _ in pairs], dtype=np.int32), n)
+
+    def column(value) -> np.ndarray:
+        return np.concatenate([value(c, o) for c, o in pairs])
+
+    dt = config.scenario.dt
+    return pa.table(
+        {
+            "rho": column(lambda c, o: np.full(n, c.rho)),
+            "interface": pa.DictionaryArray.from_arrays(codes, pa.array(names, pa.string())),
+            "alpha": column(lambda c, o: np.full(n, c.alpha)),
+            "trial": np.tile(np.arange(n, dtype=np.int64), len(pairs)),
+            "collided": column(lambda c, o: o.collided),
+            "swept_collided": column(lambda c, o: o.swept_collided),
+            "first_collision_step": column(lambda c, o: o.first_collision_step),
+            "stop_steps": column(lambda c, o: o.stop_steps),
+            "completion_time_s": column(lambda c, o: o.completion_time_s(dt)),
+            "timed_out": column(lambda c, o: o.timed_out),
+        }
     )
-    return pa.table(columns)
 
 
 def contrasts(config: ClosedLoopConfig, result: ClosedLoopResult, reference: str) -> list[dict]:

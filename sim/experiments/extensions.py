@@ -17,7 +17,7 @@ from estimators.interfaces import Evidence, make_interface
 from estimators.laws import GaussianErrorLaw
 from estimators.predictions import conformal_rank
 from sim.experiments import parameters as p
-from sim.experiments.closedloop import ClosedLoopConfig, closedloop_document, run_closedloop
+from sim.experiments.closedloop import ClosedLoopConfig, closedloop_rows, run_closedloop
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.io.formats import fixed, percent, to_csv, to_table
 from sim.stats import metrics
@@ -65,45 +65,51 @@ def dependence_study(config: ExtensionsConfig) -> list[dict]:
     """Open-loop coverage for every marginal x copula at one rho: Gaussian interfaces that
     know the true variance still miss when the composed error is not Gaussian; the
     distribution-free conformal interface does not."""
+    return [
+        row
+        for marginals in MARGINALS
+        for dependence in COPULAS
+        for row in dependence_cell(config, marginals, dependence)
+    ]
+
+
+def dependence_cell(config: ExtensionsConfig, marginals: str, dependence: str) -> list[dict]:
+    """The dependence study's rows of one marginal x copula (each cell stands alone)."""
+    ol = OpenLoopConfig(
+        rho=(config.dependence_rho,),
+        interfaces=config.dependence_interfaces,
+        sigma_p=config.sigma_p,
+        sigma_v=config.sigma_v,
+        horizon=(config.horizon,),
+        samples=config.dependence_samples,
+        levels=config.levels,
+        n_cal=config.n_cal,
+        seed=config.seed,
+        marginals=marginals,
+        dependence=dependence,
+    )
     rows = []
-    for marginals in MARGINALS:
-        for dependence in COPULAS:
-            ol = OpenLoopConfig(
-                rho=(config.dependence_rho,),
-                interfaces=config.dependence_interfaces,
-                sigma_p=config.sigma_p,
-                sigma_v=config.sigma_v,
-                horizon=(config.horizon,),
-                samples=config.dependence_samples,
-                levels=config.levels,
-                n_cal=config.n_cal,
-                seed=config.seed,
-                marginals=marginals,
-                dependence=dependence,
-            )
-            for row in run_openloop(ol):
-                n = config.dependence_samples
-                rows.append(
-                    {
-                        "marginals": marginals,
-                        "dependence": dependence,
-                        "rho": row["rho"],
-                        "achieved_rho": row["achieved_rho"],
-                        "interface": row["interface"],
-                        "component_coverage": row["component_coverage"],
-                        "coverage": row["coverage"],
-                        "coverage_se": {
-                            lv: metrics.binomial_se(float(lv), n) for lv in config.levels
-                        },
-                        "brier": row["brier"],
-                        "ece": row["ece"],
-                        "conformal_band": (
-                            {lv: conformal_band(float(lv), config.n_cal) for lv in config.levels}
-                            if row["interface"] == "conformal"
-                            else None
-                        ),
-                    }
-                )
+    for row in run_openloop(ol):
+        n = config.dependence_samples
+        rows.append(
+            {
+                "marginals": marginals,
+                "dependence": dependence,
+                "rho": row["rho"],
+                "achieved_rho": row["achieved_rho"],
+                "interface": row["interface"],
+                "component_coverage": row["component_coverage"],
+                "coverage": row["coverage"],
+                "coverage_se": {lv: metrics.binomial_se(float(lv), n) for lv in config.levels},
+                "brier": row["brier"],
+                "ece": row["ece"],
+                "conformal_band": (
+                    {lv: conformal_band(float(lv), config.n_cal) for lv in config.levels}
+                    if row["interface"] == "conformal"
+                    else None
+                ),
+            }
+        )
     return rows
 
 
@@ -181,9 +187,13 @@ def temporal_study(config: ExtensionsConfig) -> list[dict]:
             sigma_v=config.sigma_v,
             temporal_phi=phi,
         )
-        document = closedloop_document(cl, run_closedloop(cl))
-        rows.extend({"temporal_phi": phi, **row} for row in document["rows"])
+        rows.extend({"temporal_phi": phi, **row} for row in closedloop_rows(cl, run_closedloop(cl)))
     return rows
+
+
+def extension_maps(config: ExtensionsConfig) -> dict[str, list[dict]]:
+    """The closed-form studies: coverage maps and the budget guarantee."""
+    return {"coverage_map": coverage_map(config), "budget_guarantee": budget_guarantee(config)}
 
 
 def run_extensions(config: ExtensionsConfig) -> dict[str, list[dict]]:

@@ -122,6 +122,20 @@ def conflict_risk_at_queries(interface, horizon: float, means: np.ndarray, radiu
 
 def evaluate_condition(config: OpenLoopConfig, rho: float, horizon: float, samples) -> list[dict]:
     """Result rows of every interface at one (rho, horizon)."""
+    return evaluate_with_details(config, rho, horizon, samples, details=False)[0]
+
+
+def evaluate_with_details(
+    config: OpenLoopConfig, rho: float, horizon: float, samples, details: bool = True
+) -> tuple[list[dict], dict | None]:
+    """The rows of one (rho, horizon) and, from the same risks, what the rows leave out.
+
+    Each interface's composed errors, NLL terms and conflict risks are computed once; the
+    rows and the details are read from them (`openloop_details` describes the details).
+
+    Returns:
+        (rows, details or None).
+    """
     law = config.error_law(rho)
     data = composed_samples(law, horizon, samples, config.radius)
     abs_e_h = np.abs(data.e_h)
@@ -132,7 +146,7 @@ def evaluate_condition(config: OpenLoopConfig, rho: float, horizon: float, sampl
         "velocity": float(np.mean(np.abs(data.e_v) <= half_v)),
     }
     achieved_rho = float(np.corrcoef(data.e_p, data.e_v)[0, 1]) if rho not in (-1, 1) else rho
-    rows = []
+    rows, extras = [], {}
     for name in config.interfaces:
         interface = deploy_interface(name, law, config.seed, config.n_cal)
         at_zero = interface.predict(np.zeros(1), np.zeros(1), horizon)
@@ -140,8 +154,10 @@ def evaluate_condition(config: OpenLoopConfig, rho: float, horizon: float, sampl
         coverage = {lv: float(np.mean(abs_e_h <= half[lv])) for lv in config.levels}
         analytic = {lv: _analytic(half[lv], true_std, law.is_gaussian) for lv in config.levels}
         # the predictive law centred on 0 scores the composed error directly
-        nll = float(np.mean(at_zero.nll(data.e_h)))
+        nll_terms = np.asarray(at_zero.nll(data.e_h), dtype=float)
         risk = conflict_risk_at_queries(interface, horizon, data.means, config.radius)
+        brier = metrics.brier_score(risk, data.event)
+        ece = metrics.expected_calibration_error(risk, data.event, config.ece_bins)
         rows.append(
             {
                 "rho": rho,
@@ -150,14 +166,42 @@ def evaluate_condition(config: OpenLoopConfig, rho: float, horizon: float, sampl
                 "variance": _scalar(at_zero.variance),
                 "coverage": coverage,
                 "analytic_coverage": analytic,
-                "nll": nll,
-                "brier": metrics.brier_score(risk, data.event),
-                "ece": metrics.expected_calibration_error(risk, data.event, config.ece_bins),
+                "nll": float(np.mean(nll_terms)),
+                "brier": brier,
+                "ece": ece,
                 "component_coverage": component,
                 "achieved_rho": achieved_rho,
             }
         )
-    return rows
+        if details:
+            extras[interface.name] = _interface_details(config, data, nll_terms, risk, brier, ece)
+    if not details:
+        return rows, None
+    components = {"position": {}, "velocity": {}}
+    for lv in config.levels:
+        half_p, half_v = law.marginal_half_width(float(lv))
+        components["position"][lv] = float(np.mean(np.abs(data.e_p) <= half_p))
+        components["velocity"][lv] = float(np.mean(np.abs(data.e_v) <= half_v))
+    return rows, {"components": components, "interfaces": extras}
+
+
+def _interface_details(config, data, nll_terms, risk, brier: float, ece: float) -> dict:
+    """Standard errors and the reliability curve of one interface's scores."""
+    squared = (risk - data.event) ** 2
+    counts, mean_risk, event_rate = metrics.reliability_curve(risk, data.event, config.ece_bins)
+    return {
+        "nll_se": metrics.mean_standard_error(nll_terms),
+        "brier": brier,
+        "brier_se": metrics.mean_standard_error(squared),
+        "ece": ece,
+        "ece_se": _ece_se(risk, data.event, config.ece_bins),
+        "reliability": {
+            "counts": counts.astype(int).tolist(),
+            "mean_risk": mean_risk.tolist(),
+            "event_rate": event_rate.tolist(),
+        },
+        "samples": int(data.e_h.size),
+    }
 
 
 def _scalar(x) -> float:
@@ -195,43 +239,14 @@ def openloop_details(config: OpenLoopConfig, rho: float, samples: OpenLoopSample
 
     Per interface: the Monte Carlo standard errors of NLL, Brier score and ECE, and the
     reliability curve of the conflict risk; per module: the component coverage at every
-    level. The composed errors, conflict events and risks come from `sim.experiments.openloop`'s own
-    `composed_samples` and `conflict_risk_at_queries`, so the Brier score and ECE
-    recomputed here equal the rows' bit for bit (a test checks this).
+    level. They are computed with the rows (`evaluate_with_details`), from the same composed
+    errors, conflict events and risks, so the Brier score and ECE here equal the rows' bit for
+    bit (a test checks this).
 
     Returns:
         {"components": {module: {level: coverage}}, "interfaces": {name: {...}}}.
     """
-    law = config.error_law(rho)
-    h = config.horizon[0]
-    data = composed_samples(law, h, samples, config.radius)
-    components = {"position": {}, "velocity": {}}
-    for lv in config.levels:
-        half_p, half_v = law.marginal_half_width(float(lv))
-        components["position"][lv] = float(np.mean(np.abs(data.e_p) <= half_p))
-        components["velocity"][lv] = float(np.mean(np.abs(data.e_v) <= half_v))
-    out = {}
-    for name in config.interfaces:
-        interface = deploy_interface(name, law, config.seed, config.n_cal)
-        at_zero = interface.predict(np.zeros(1), np.zeros(1), h)
-        nll_terms = np.asarray(at_zero.nll(data.e_h), dtype=float)
-        risk = conflict_risk_at_queries(interface, h, data.means, config.radius)
-        squared = (risk - data.event) ** 2
-        counts, mean_risk, event_rate = metrics.reliability_curve(risk, data.event, config.ece_bins)
-        out[interface.name] = {
-            "nll_se": metrics.mean_standard_error(nll_terms),
-            "brier": metrics.brier_score(risk, data.event),
-            "brier_se": metrics.mean_standard_error(squared),
-            "ece": metrics.expected_calibration_error(risk, data.event, config.ece_bins),
-            "ece_se": _ece_se(risk, data.event, config.ece_bins),
-            "reliability": {
-                "counts": counts.astype(int).tolist(),
-                "mean_risk": mean_risk.tolist(),
-                "event_rate": event_rate.tolist(),
-            },
-            "samples": int(data.e_h.size),
-        }
-    return {"components": components, "interfaces": out}
+    return evaluate_with_details(config, rho, config.horizon[0], samples)[1]
 
 
 def variance_response(

@@ -8,9 +8,12 @@ holds: results only, so the same seed gives the same bytes) with the replays of 
 instructive trials. Writing the run directory, the figures and the recordings is the
 command line's (`sim.cli.paper`).
 
-Independent stages (the two closed-loop suites, the extension studies) go to the executor
-it is handed (worker processes, or inline); every stage is a pure function of the seed, so
-results do not depend on the number of workers.
+Every stage is cut into jobs that go to the executor it is handed (worker processes, or
+inline): the closed loops (one job, so that one worker loads the compiled engine once),
+each cell of the dependence study, each rho of the open loop and of the calibration study,
+the checks. Jobs are submitted longest first, so that the workers finish together. Every
+job is a pure function of the seed and its results are put together in a fixed order, so
+results do not depend on the number of workers or on which job ends first.
 """
 
 from __future__ import annotations
@@ -33,18 +36,26 @@ from sim.experiments.checks import (
 from sim.experiments.closedloop import (
     ClosedLoopConfig,
     ClosedLoopResult,
-    closedloop_document,
+    closedloop_rows,
+    comparisons,
     contrasts,
     outcome_dict,
     run_closedloop,
     trials_table,
 )
-from sim.experiments.extensions import ExtensionsConfig, run_extensions
+from sim.experiments.extensions import (
+    COPULAS,
+    MARGINALS,
+    ExtensionsConfig,
+    dependence_cell,
+    extension_maps,
+    temporal_study,
+)
 from sim.experiments.openloop import (
     OpenLoopConfig,
     OpenLoopSamples,
-    openloop_details,
-    run_openloop,
+    evaluate_condition,
+    evaluate_with_details,
     variance_response,
 )
 from sim.experiments.trial import TrialConfig, TrialReplay, replay_trial
@@ -187,49 +198,89 @@ def protocol_label(quick: bool) -> str:
 # ----------------------------------------------------------------------------- open loop
 
 
+def openloop_part(
+    config: OpenLoopConfig,
+    rho: float,
+    reliability: bool,
+    ratios: tuple[float, ...] = (),
+    rows: bool = True,
+) -> dict:
+    """The open-loop results of one rho (a job of the open-loop stage).
+
+    Rows (`sim.experiments.openloop`) with their standard errors, the components, the
+    reliability curves when `reliability`, and the variance response at `ratios`; all from
+    the same matched draws as every other rho.
+    """
+    samples = OpenLoopSamples.draw(config)
+    out = {"rows": [], "components": [], "reliability": [], "variance_response": []}
+    if ratios:
+        out["variance_response"] = variance_response(config, rho, samples, ratios)
+    if not rows:
+        return out
+    first, details = evaluate_with_details(config, rho, config.horizon[0], samples)
+    later = [r for h in config.horizon[1:] for r in evaluate_condition(config, rho, h, samples)]
+    out["components"].append({"rho": rho, **details["components"]})
+    for row in [*first, *later]:
+        extra = details["interfaces"][row["interface"]]
+        row.update(
+            nll_se=extra["nll_se"],
+            brier_se=extra["brier_se"],
+            ece_se=extra["ece_se"],
+            samples=extra["samples"],
+        )
+        if reliability:
+            out["reliability"].append(
+                {
+                    "rho": rho,
+                    "interface": row["interface"],
+                    "ece": row["ece"],
+                    **extra["reliability"],
+                }
+            )
+        out["rows"].append(row)
+    return out
+
+
+def openloop_jobs(
+    config: OpenLoopConfig,
+    reliability_rho: tuple[float, ...],
+    response_rho: tuple[float, ...] = (),
+    ratios: tuple[float, ...] = (),
+) -> dict[float, tuple]:
+    """rho -> the arguments of its `openloop_part` job."""
+    every = list(dict.fromkeys([*config.rho, *response_rho]))
+    return {
+        rho: (
+            config,
+            rho,
+            rho in reliability_rho,
+            ratios if rho in response_rho else (),
+            rho in config.rho,
+        )
+        for rho in every
+    }
+
+
+def merge_openloop(
+    config: OpenLoopConfig, response_rho: tuple[float, ...], parts: dict[float, dict]
+) -> dict:
+    """The open-loop stage's results from its parts, in the order of `config.rho`."""
+    return {
+        key: [item for rho in config.rho for item in parts[rho][key]]
+        for key in ("rows", "components", "reliability")
+    } | {"variance_response": [r for rho in response_rho for r in parts[rho]["variance_response"]]}
+
+
 def openloop_stage(
     config: OpenLoopConfig,
     reliability_rho: tuple[float, ...],
     response_rho: tuple[float, ...] = (),
     ratios: tuple[float, ...] = (),
 ) -> dict:
-    """Open-loop rows (`sim.experiments.openloop`) with their standard errors, components,
-    reliability, and the variance response at `response_rho`."""
-    rows = run_openloop(config)
-    samples = OpenLoopSamples.draw(config)
-    reliability = []
-    components = []
-    response = [
-        row for rho in response_rho for row in variance_response(config, rho, samples, ratios)
-    ]
-    for rho in config.rho:
-        details = openloop_details(config, rho, samples)
-        components.append({"rho": rho, **details["components"]})
-        for row in rows:
-            if row["rho"] != rho:
-                continue
-            extra = details["interfaces"][row["interface"]]
-            row.update(
-                nll_se=extra["nll_se"],
-                brier_se=extra["brier_se"],
-                ece_se=extra["ece_se"],
-                samples=extra["samples"],
-            )
-            if rho in reliability_rho:
-                reliability.append(
-                    {
-                        "rho": rho,
-                        "interface": row["interface"],
-                        "ece": row["ece"],
-                        **extra["reliability"],
-                    }
-                )
-    return {
-        "rows": rows,
-        "components": components,
-        "reliability": reliability,
-        "variance_response": response,
-    }
+    """Open-loop rows with their standard errors, components, reliability, and the variance
+    response at `response_rho` (the open-loop stage's jobs, here one after another)."""
+    jobs = openloop_jobs(config, reliability_rho, response_rho, ratios)
+    return merge_openloop(config, response_rho, {k: openloop_part(*a) for k, a in jobs.items()})
 
 
 # ----------------------------------------------------------------------------- closed loop
@@ -323,39 +374,107 @@ class Stages:
         pass
 
 
-def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) -> PaperRun:
-    """Run every experiment of the paper and those beyond it.
+def closed_loops(config: PaperConfig) -> dict:
+    """The closed-loop work of the run: both suites, the main suite's paired comparisons and
+    the temporal study, with the time of each [s] (one job: the compiled engine is loaded
+    once, in one process)."""
+    seconds = {}
+    t0 = time.perf_counter()
+    main = run_closedloop(config.closedloop())
+    seconds["closedloop"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sensitivity = run_closedloop(config.sensitivity())
+    seconds["sensitivity"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    temporal = temporal_study(config.beyond())
+    paired = comparisons(config.closedloop(), main)
+    seconds["extensions"] = time.perf_counter() - t0
+    return {
+        "main": main,
+        "sensitivity": sensitivity,
+        "temporal": temporal,
+        "comparisons": paired,
+        "seconds": seconds,
+    }
 
-    The two closed-loop suites and the extension studies go to `executor`; the open-loop
-    evaluation, the calibration study and the checks run here meanwhile.
+
+# Relative cost of a dependence cell: copulas solved on a grid, then t and uniform marginals.
+_CELL_COST = {"frank": 8, "gumbel": 8, "clayton": 6, "t": 4, "uniform": 2, "laplace": 1}
+
+
+def _cell_cost(cell: tuple[str, str]) -> int:
+    return sum(_CELL_COST.get(name.partition(":")[0], 0) for name in cell)
+
+
+def paper_jobs(config: PaperConfig) -> list[tuple[tuple, object, tuple]]:
+    """Every job of the run as (key, function, arguments), longest first."""
+    ol, calibration, beyond = config.openloop(), config.calibration(), config.beyond()
+    cells = sorted(((m, d) for m in MARGINALS for d in COPULAS), key=_cell_cost, reverse=True)
+    jobs = [(("closed loops",), closed_loops, (config,))]
+    jobs += [(("dependence", m, d), dependence_cell, (beyond, m, d)) for m, d in cells]
+    jobs += [
+        (("calibration", rho), calibration_stage, (replace(calibration, rho=(rho,)),))
+        for rho in calibration.rho
+    ]
+    parts = openloop_jobs(ol, config.check_rho, config.table_rho, config.response_ratios)
+    jobs += [(("openloop", rho), openloop_part, args) for rho, args in parts.items()]
+    jobs += [(("analytic",), closed_form_checks, (config,)), (("maps",), extension_maps, (beyond,))]
+    return jobs
+
+
+def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) -> PaperRun:
+    """Run every experiment of the paper and those beyond it, as jobs on `executor`.
+
+    A stage's time is the sum of its jobs' wall times [s] (their work, wherever it ran).
     """
     log = log or Stages()
+    log.start("closedloop")
+    futures = {key: executor.submit(timed, fn, *args) for key, fn, args in paper_jobs(config)}
+    done: dict[tuple, object] = {}
+    seconds: dict[tuple, float] = {}
+
+    def wait(*keys) -> float:
+        for key in keys:
+            if key not in done:
+                done[key], seconds[key] = futures[key].result()
+        return sum(seconds[k] for k in keys)
+
     timings: dict[str, float] = {}
-    log.start("closedloop")
-    main_future = executor.submit(timed, run_closedloop, config.closedloop())
-    sens_future = executor.submit(timed, run_closedloop, config.sensitivity())
-    beyond_future = executor.submit(timed, run_extensions, config.beyond())
-    openloop = _stage(log, timings, "openloop", lambda o: f"{len(o['rows'])} rows")(
-        openloop_stage, config.openloop(), config.check_rho, config.table_rho,
-        config.response_ratios,
-    )  # fmt: skip
-    calibration = _stage(log, timings, "calibration", lambda c: f"{len(c)} rows")(
-        calibration_stage, config.calibration()
-    )
-    checks = _stage(log, timings, "analytic", lambda _: "Eq. 5 coverage, Eq. 6/7 identity")(
-        closed_form_checks, config
-    )
-    log.start("closedloop")
-    main, timings["closedloop"] = main_future.result()
+    ol = config.openloop()
+    keys = [k for k in futures if k[0] == "openloop"]
+    timings["openloop"] = wait(*keys)
+    openloop = merge_openloop(ol, config.table_rho, {k[1]: done[k] for k in keys})
+    log.done("openloop", timings["openloop"], f"{len(openloop['rows'])} rows")
+    keys = [k for k in futures if k[0] == "calibration"]
+    timings["calibration"] = wait(*keys)
+    calibration = [row for k in keys for row in done[k]]
+    log.done("calibration", timings["calibration"], f"{len(calibration)} rows")
+    timings["analytic"] = wait(("analytic",))
+    checks = done[("analytic",)]
+    log.done("analytic", timings["analytic"], "Eq. 5 coverage, Eq. 6/7 identity")
+    wait(("closed loops",))
+    loops = done[("closed loops",)]
+    main, sens = loops["main"], loops["sensitivity"]
+    timings["closedloop"] = loops["seconds"]["closedloop"]
     log.done("closedloop", timings["closedloop"], f"{len(main.conditions)} conditions")
-    sens, timings["sensitivity"] = sens_future.result()
+    timings["sensitivity"] = loops["seconds"]["sensitivity"]
     log.done("sensitivity", timings["sensitivity"], f"{len(sens.conditions)} conditions")
-    beyond, timings["extensions"] = beyond_future.result()
+    cells = [("dependence", m, d) for m in MARGINALS for d in COPULAS]
+    timings["extensions"] = wait(*cells, ("maps",)) + loops["seconds"]["extensions"]
+    maps = done[("maps",)]
+    beyond = {
+        "dependence": [row for key in cells for row in done[key]],
+        "coverage_map": maps["coverage_map"],
+        "budget_guarantee": maps["budget_guarantee"],
+        "temporal": loops["temporal"],
+    }
     log.done("extensions", timings["extensions"], ", ".join(beyond))
     trials, replays = _stage(
         log, timings, "trials", lambda tr: f"{len(tr[1])} instructive trials replayed"
     )(replay_instructive_trials, config, main)
-    results = results_document(config, openloop, calibration, checks, main, sens, beyond, trials)
+    results = results_document(
+        config, openloop, calibration, checks, main, sens, beyond, trials, loops["comparisons"]
+    )
     return PaperRun(config, results, replays, timings, main, sens)
 
 
@@ -385,10 +504,15 @@ def replay_instructive_trials(
     return trials, replays
 
 
-def results_document(config, openloop, calibration, checks, main, sens, beyond, trials) -> dict:
-    """Every number of the run as results.json holds it (JSON types only)."""
+def results_document(
+    config, openloop, calibration, checks, main, sens, beyond, trials, paired=None
+) -> dict:
+    """Every number of the run as results.json holds it (JSON types only).
+
+    `paired` is `comparisons` of the main suite when already computed.
+    """
     cl_config, sens_config = config.closedloop(), config.sensitivity()
-    main_document = closedloop_document(cl_config, main)
+    paired = comparisons(cl_config, main) if paired is None else paired
     results = {
         "protocol": "quick" if config.quick else "paper",
         "label": protocol_label(config.quick),
@@ -398,11 +522,11 @@ def results_document(config, openloop, calibration, checks, main, sens, beyond, 
         "reliability": openloop["reliability"],
         "variance_response": openloop["variance_response"],
         "closedloop": {
-            "rows": main_document["rows"],
+            "rows": closedloop_rows(cl_config, main),
             "contrasts": contrasts(cl_config, main, "oracle"),
         },
         "sensitivity": {
-            "rows": closedloop_document(sens_config, sens)["rows"],
+            "rows": closedloop_rows(sens_config, sens),
             "contrasts": contrasts(sens_config, sens, "oracle"),
         },
         "calibration": calibration,
@@ -410,7 +534,7 @@ def results_document(config, openloop, calibration, checks, main, sens, beyond, 
         "instructive_trials": trials,
         "extensions": {
             **beyond,
-            "comparisons": main_document["comparisons"],
+            "comparisons": paired,
         },
     }
     # Through JSON and back, so what the tables are rendered from is what results.json holds.
@@ -441,7 +565,8 @@ def trials_parquet(config: PaperConfig, main: ClosedLoopResult, sens: ClosedLoop
         ("sensitivity", config.sensitivity(), sens),
     ):
         table = trials_table(cfg, result)
-        names = pa.array([suite] * table.num_rows).dictionary_encode()
+        codes = np.zeros(table.num_rows, dtype=np.int32)
+        names = pa.DictionaryArray.from_arrays(codes, pa.array([suite], pa.string()))
         seeds = pa.array(np.full(table.num_rows, cfg.seed, dtype=np.int64))
         parts.append(table.add_column(0, "suite", names).add_column(1, "seed", seeds))
     return pa.concat_tables(parts)

@@ -10,6 +10,7 @@ alpha, so every condition sees the same worlds and the same normals (matched tri
 
 from __future__ import annotations
 
+import threading
 from enum import IntEnum
 
 import numpy as np
@@ -60,24 +61,68 @@ class BlockNormals:
     normals (z1 of every trial, then z2). A Generator's normals do not depend on how a
     run of them is split into calls, so drawing steps [a, b) then [b, c) gives what one
     draw of [a, c) gives: only the steps some trial of the block still needs are drawn,
-    straight into one buffer (no per-step copies).
+    straight into one buffer (no per-step copies). Buffers of `BUFFER_STEPS` steps are
+    reused by later blocks once `release`d (`_BUFFERS`): fresh memory costs a page fault
+    per 4 KiB, about a third of the cost of drawing into it.
     """
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
         self.steps = 0  # steps drawn so far
-        self._z = np.empty((0, 2, TRIAL_BLOCK))
+        self._z: np.ndarray | None = None
 
     def upto(self, steps: int) -> np.ndarray:
         """The normals of steps [0, steps) at least, shape (>= steps, 2, TRIAL_BLOCK)."""
+        if self.rng is None:
+            raise RuntimeError("the normals of this block were released")
         if steps > self.steps:
-            if steps > self._z.shape[0]:
-                grown = np.empty((max(steps, 2 * self._z.shape[0]), 2, TRIAL_BLOCK))
-                grown[: self.steps] = self._z[: self.steps]
-                self._z = grown
+            if self._z is None or steps > self._z.shape[0]:
+                self._z = _grown(self._z, self.steps, steps)
             self.rng.standard_normal(out=self._z[self.steps : steps])
             self.steps = steps
         return self._z
+
+    def release(self) -> None:
+        """Hand the buffer on to later blocks; this block draws no more."""
+        _BUFFERS.give(self._z)
+        self._z, self.rng = None, None
+
+
+BUFFER_STEPS = 128  # steps of a recycled block buffer (2 MiB) [steps]
+
+
+class _BufferPool:
+    """Recycled (BUFFER_STEPS, 2, TRIAL_BLOCK) buffers, at most `limit` of them."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self.free, self.lock = limit, [], threading.Lock()
+
+    def take(self) -> np.ndarray:
+        with self.lock:
+            if self.free:
+                return self.free.pop()
+        return np.empty((BUFFER_STEPS, 2, TRIAL_BLOCK))
+
+    def give(self, z: np.ndarray | None) -> None:
+        if z is not None and z.shape[0] == BUFFER_STEPS:
+            with self.lock:
+                if len(self.free) < self.limit:
+                    self.free.append(z)
+
+
+_BUFFERS = _BufferPool(limit=32)
+
+
+def _grown(z: np.ndarray | None, kept: int, steps: int) -> np.ndarray:
+    """A buffer of at least `steps` steps holding the first `kept` steps of `z`."""
+    if z is None and steps <= BUFFER_STEPS:
+        return _BUFFERS.take()
+    size = max(steps, 2 * (0 if z is None else z.shape[0]))
+    grown = np.empty((size, 2, TRIAL_BLOCK))
+    if kept:
+        grown[:kept] = z[:kept]
+    _BUFFERS.give(z)
+    return grown
 
 
 class TrialDraws:
@@ -126,6 +171,11 @@ class TrialDraws:
         i0 = max(b * TRIAL_BLOCK - self.offset, 0)
         i1 = min((b + 1) * TRIAL_BLOCK - self.offset, self.n_trials)
         return i0, i1
+
+    def release(self) -> None:
+        """Hand the blocks' buffers on to later draws; these draws give no more normals."""
+        for block in self.blocks:
+            block.release()
 
     def normals(self, step: int, trials: np.ndarray | None = None) -> np.ndarray:
         """Standard normals (z1, z2) at `step` of every trial, or of `trials` (sorted indices

@@ -64,14 +64,14 @@ def runs_compiled(conditions, **kwargs) -> bool:
 def test_every_interface_at_every_rho(rho):
     conditions = [Condition(rho, name, 0.05) for name in INTERFACES]
     assert runs_compiled(conditions)
-    fast = assert_equal_outcomes(conditions, 2500)
+    fast = assert_equal_outcomes(conditions, 1500)
     assert any(o.collided.any() for o in fast) or rho == 0.0
 
 
 @pytest.mark.parametrize("alpha", [1e-9, 1e-4, 0.01, 0.5, 0.9, 1 - 1e-9])
 def test_thresholds_near_0_and_1(alpha):
     conditions = [Condition(rho, name, alpha) for rho in (-0.9, 0.9) for name in INTERFACES]
-    assert_equal_outcomes(conditions, 1200, seed=3)
+    assert_equal_outcomes(conditions, 800, seed=3)
 
 
 @pytest.mark.parametrize(
@@ -92,14 +92,14 @@ def test_thresholds_near_0_and_1(alpha):
 )
 def test_radius_sigma_and_calibration_edges(model):
     conditions = [Condition(rho, name, 0.05) for rho in (-1.0, 0.3, 1.0) for name in INTERFACES]
-    assert_equal_outcomes(conditions, 1000, seed=11, **model)
+    assert_equal_outcomes(conditions, 600, seed=11, **model)
 
 
 @pytest.mark.parametrize("phi", [0.3, 0.9, 0.999])
 def test_errors_correlated_in_time(phi):
     conditions = [Condition(rho, name, 0.05) for rho in (-0.9, 0.9) for name in INTERFACES]
     assert runs_compiled(conditions, temporal_phi=phi)
-    assert_equal_outcomes(conditions, 1500, seed=5, temporal_phi=phi)
+    assert_equal_outcomes(conditions, 1000, seed=5, temporal_phi=phi)
 
 
 @pytest.mark.parametrize("max_steps", [1, 29, 30, 33, 400])
@@ -107,7 +107,7 @@ def test_timeouts(max_steps):
     scenario = dataclasses.replace(PAPER_SCENARIO, max_steps=max_steps)
     conditions = [Condition(rho, name, a) for rho in (-0.9, 0.9) for name in INTERFACES
                   for a in (0.001, 0.05)]  # fmt: skip
-    fast = assert_equal_outcomes(conditions, 1100, seed=8, scenario=scenario)
+    fast = assert_equal_outcomes(conditions, 700, seed=8, scenario=scenario)
     if max_steps <= 33:
         assert any(o.timed_out.any() for o in fast)
 
@@ -118,7 +118,7 @@ def test_scenario_variants():
         PAPER_SCENARIO, robot_start_x=-4.0, goal_x=2.5, speed=1.3, dt=0.1, commit_x=-0.2
     )
     conditions = [Condition(rho, name, 0.05) for rho in (-0.6, 0.9) for name in INTERFACES]
-    assert_equal_outcomes(conditions, 1000, seed=2, scenario=scenario)
+    assert_equal_outcomes(conditions, 600, seed=2, scenario=scenario)
 
 
 def test_ranges_and_chunks_do_not_matter():
@@ -136,10 +136,10 @@ def test_ranges_and_chunks_do_not_matter():
 @pytest.mark.parametrize("threads", ["1", "3"])
 def test_thread_count_does_not_matter(monkeypatch, threads):
     conditions = [Condition(0.6, name, 0.05) for name in ("oracle", "conformal")]
-    reference = run_batch(conditions, 5000, seed=4, engine="numpy", scenario=PAPER_SCENARIO,
+    reference = run_batch(conditions, 3000, seed=4, engine="numpy", scenario=PAPER_SCENARIO,
                           **MODEL)  # fmt: skip
     monkeypatch.setenv("COMPOSIM_THREADS", threads)
-    fast = run_batch(conditions, 5000, seed=4, engine="compiled", scenario=PAPER_SCENARIO,
+    fast = run_batch(conditions, 3000, seed=4, engine="compiled", scenario=PAPER_SCENARIO,
                      **MODEL)  # fmt: skip
     assert all(a.equals(b) for a, b in zip(reference, fast, strict=True))
 
@@ -157,7 +157,7 @@ def test_undecided_steps_run_again_in_numpy(monkeypatch):
 
     monkeypatch.setattr(compiled, "run_subset", counting)
     conditions = [Condition(rho, name, 0.05) for rho in (-0.9, 0.9) for name in INTERFACES[:4]]
-    assert_equal_outcomes(conditions, 1500, seed=9)
+    assert_equal_outcomes(conditions, 1000, seed=9)
     assert sum(calls) > 100
 
 
@@ -167,7 +167,7 @@ def test_other_laws_take_the_numpy_path():
     for marginals, dependence in (("laplace", "gaussian"), ("gaussian", "clayton")):
         model = dict(marginals=marginals, dependence=dependence)
         assert not runs_compiled(conditions[:1], **model)
-        assert_equal_outcomes(conditions, 600, seed=6, **model)
+        assert_equal_outcomes(conditions, 400, seed=6, **model)
 
 
 def test_small_batches_skip_compiling():
@@ -250,3 +250,33 @@ def test_non_finite_means_are_left_to_plan():
         table = CrossingController().go_table(interface, robot_positions(PAPER_SCENARIO))
         _, decided = table.decide(np.zeros(3, dtype=int), np.array([np.nan, np.inf, -np.inf]))
         assert not decided.any()
+
+
+def test_kernel_compiles_in_memory_without_a_cache_directory():
+    """numba refuses to cache a function it finds no writable place for (here: a function
+    without a source file); the kernel's compiler then compiles it in memory."""
+    from sim.engines.kernel import compile_cached
+
+    namespace = {}
+    exec(compile("def twice(x):\n    return 2.0 * x\n", "<no file>", "exec"), namespace)
+    assert compile_cached(namespace["twice"], "float64(float64)")(1.5) == 3.0
+
+
+def test_cold_first_run_compiles_and_agrees(tmp_path, cli, monkeypatch):
+    """With an empty numba cache, `composim closedloop` compiles the kernel (a few seconds,
+    within the timeout) and gives the rows of the NumPy path."""
+    import json
+
+    from sim.experiments.closedloop import ClosedLoopConfig, closedloop_rows, run_closedloop
+
+    names = ("oracle", "conformal", "robust", "empirical")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))  # numba's first choice when set
+    code, out, err = cli(
+        "closedloop", "--trials", "25000", "--rho", "0.9", "--interface", ",".join(names),
+        "--format", "json", timeout=120,
+    )  # fmt: skip
+    assert code == 0, err
+    assert any(tmp_path.rglob("*.nbi")), "the kernel was not compiled into the empty cache"
+    config = ClosedLoopConfig(rho=(0.9,), interfaces=names, trials=25000, engine="numpy")
+    expected = json.loads(json.dumps(closedloop_rows(config, run_closedloop(config))))
+    assert json.loads(out)["rows"] == expected

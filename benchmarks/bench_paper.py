@@ -1,0 +1,70 @@
+"""`make paper` wall time of two checkouts, measured in one run, interleaved.
+
+    .venv/bin/python benchmarks/bench_paper.py BASE_CHECKOUT NEW_CHECKOUT [--repeat N]
+
+Each checkout must have its venv installed (`make install`). The runs alternate between
+the two checkouts (the order flips every round, so that neither always runs first on a
+warm or a cold machine); the wall time of `make paper` includes start-up, numba's kernel
+load and every file written. Prints every run, the median of each checkout, the ratio of
+the medians, the load average before and after, and the median time of each stage from
+the runs' manifests. The machine's other work moves absolute times; compare the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def make_paper(checkout: Path) -> tuple[float, dict]:
+    """One `make paper` in `checkout`: (wall time [s], the manifest's stage timings)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        ["make", "-s", "-C", str(checkout), "paper"], capture_output=True, text=True
+    )
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"make paper failed in {checkout}:\n{proc.stderr[-2000:]}")
+    manifest = json.loads((checkout / "runs" / "paper" / "manifest.json").read_text())
+    return seconds, manifest["timings_s"]
+
+
+def load() -> str:
+    return Path("/proc/loadavg").read_text().split(" ")[0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("base", type=Path, help="checkout of the reference (e.g. main)")
+    parser.add_argument("new", type=Path, help="checkout to compare")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each checkout")
+    args = parser.parse_args()
+    checkouts = {"base": args.base.resolve(), "new": args.new.resolve()}
+    times: dict[str, list[float]] = {k: [] for k in checkouts}
+    stages: dict[str, list[dict]] = {k: [] for k in checkouts}
+    print(f"load average before: {load()}")
+    for round_ in range(args.repeat):
+        order = ["base", "new"] if round_ % 2 == 0 else ["new", "base"]
+        for key in order:
+            seconds, timings = make_paper(checkouts[key])
+            times[key].append(seconds)
+            stages[key].append(timings)
+            print(f"round {round_ + 1}: {key:4s} {seconds:6.1f} s  (load {load()})", flush=True)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"load average after: {load()}")
+    print(f"median make paper: base {med['base']:.1f} s, new {med['new']:.1f} s")
+    print(f"ratio new / base: {med['new'] / med['base']:.3f} ({med['base'] / med['new']:.2f}x)")
+    names = list(dict.fromkeys([*stages["base"][0], *stages["new"][0]]))
+    print(f"\n{'stage (median of manifests) [s]':<34s} {'base':>7s} {'new':>7s}")
+    for name in names:
+        row = [statistics.median(s.get(name, float("nan")) for s in stages[k]) for k in checkouts]
+        print(f"{name:<34s} {row[0]:7.2f} {row[1]:7.2f}")
+
+
+if __name__ == "__main__":
+    main()
