@@ -43,7 +43,9 @@ screenshot: install
 	fi
 	bash viz/screenshot.sh
 
+# bench_paper.py (make paper against another checkout) takes the two checkouts' paths.
 bench: install
+	$(BIN)/python benchmarks/bench_engine.py
 	$(BIN)/python benchmarks/bench_core.py
 	$(BIN)/python benchmarks/bench_recording.py
 	$(BIN)/python benchmarks/bench_audit.py

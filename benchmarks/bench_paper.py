@@ -2,6 +2,9 @@
 
     .venv/bin/python benchmarks/bench_paper.py BASE_CHECKOUT NEW_CHECKOUT [--repeat N]
 
+Also times `composim closedloop` with its defaults (28 conditions x 30,000 trials, start-up
+and numba's kernel load included) in both checkouts and checks their JSON rows are equal.
+
 Each checkout must have its venv installed (`make install`). The runs alternate between
 the two checkouts (the order flips every round, so that neither always runs first on a
 warm or a cold machine); the wall time of `make paper` includes start-up, numba's kernel
@@ -34,6 +37,21 @@ def make_paper(checkout: Path) -> tuple[float, dict]:
     return seconds, manifest["timings_s"]
 
 
+def closedloop(checkout: Path) -> tuple[float, list]:
+    """`composim closedloop --format json` in `checkout`: (wall time [s], its rows)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [str(checkout / ".venv" / "bin" / "composim"), "closedloop", "--format", "json"],
+        capture_output=True,
+        text=True,
+        cwd=checkout,
+    )
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"composim closedloop failed in {checkout}:\n{proc.stderr[-2000:]}")
+    return seconds, json.loads(proc.stdout)["rows"]
+
+
 def load() -> str:
     return Path("/proc/loadavg").read_text().split(" ")[0]
 
@@ -55,6 +73,19 @@ def main() -> None:
             times[key].append(seconds)
             stages[key].append(timings)
             print(f"round {round_ + 1}: {key:4s} {seconds:6.1f} s  (load {load()})", flush=True)
+    cl_times: dict[str, list[float]] = {k: [] for k in checkouts}
+    rows = {}
+    for round_ in range(args.repeat):
+        for key in ["base", "new"] if round_ % 2 == 0 else ["new", "base"]:
+            seconds, rows[key] = closedloop(checkouts[key])
+            cl_times[key].append(seconds)
+            print(f"round {round_ + 1}: {key:4s} closedloop {seconds:6.2f} s  (load {load()})")
+    cl = {k: statistics.median(v) for k, v in cl_times.items()}
+    print(
+        f"composim closedloop (28 conditions, with start-up): base {cl['base']:.2f} s, "
+        f"new {cl['new']:.2f} s, {cl['base'] / cl['new']:.2f}x; "
+        f"rows identical: {rows['base'] == rows['new']}"
+    )
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"load average after: {load()}")
     print(f"median make paper: base {med['base']:.1f} s, new {med['new']:.1f} s")

@@ -2,8 +2,7 @@
 
 The experiments come from `sim.experiments.paper.compute`; this module writes what they
 return: results.json, the tables and the report (`sim.report`), the per-trial Parquet, the
-figures and the recordings (viz; rendered and recorded in the worker pool while the rest is
-written).
+figures (rendered in the worker pool while the rest is written) and the recordings (viz).
 """
 
 from __future__ import annotations
@@ -98,18 +97,22 @@ def write_results(paper: PaperRun, run: RunDirectory, log: StageLog) -> None:
     log.done("parquet", timings["parquet"], "trials.parquet")
 
 
-def record_files(paths: dict[str, str], config: PaperConfig, results: dict, replays: dict) -> int:
-    """Write the batch recordings and those of the instructive trials to `paths` (key ->
-    file); returns how many (a worker-process job: rerun is imported where it runs)."""
+def write_recordings(paper: PaperRun, run: RunDirectory) -> int:
+    """The batch recordings and those of the instructive trials; returns how many."""
     from viz.recordings.batch import record_closedloop, record_openloop
     from viz.recordings.trial import record_trial
 
-    record_openloop(Path(paths["openloop"]), config.openloop(), results["openloop"])
+    config, results = paper.config, paper.results
+    names = recording_names(results)
+    record_openloop(run.file(names["openloop"]), config.openloop(), results["openloop"])
+    run.add(names["openloop"])
     for key, suite in (("closedloop", config.closedloop()), ("sensitivity", config.sensitivity())):
-        record_closedloop(Path(paths[key]), suite, results[key]["rows"])
-    for key, replay in replays.items():
-        record_trial(Path(paths[key]), replay)
-    return 3 + len(replays)
+        record_closedloop(run.file(names[key]), suite, results[key]["rows"])
+        run.add(names[key])
+    for key, replay in paper.replays.items():
+        record_trial(run.file(names[key]), replay)
+        run.add(names[key])
+    return 3 + len(paper.replays)
 
 
 def render_paper_figures(results: dict) -> dict[str, bytes]:
@@ -138,8 +141,8 @@ def run_paper(
 ) -> PaperRun:
     """Run the reproduction into the run directory `run`; the caller calls `run.finish()`.
 
-    The experiments' jobs, then the figures and the recordings, run in the worker pool
-    while this process writes the results, tables, report and trials.parquet. Results do
+    The experiments' jobs, then the figures, run in the worker pool while this process
+    writes the results, tables, report, trials.parquet and the recordings. Results do
     not depend on `workers`. Stage timings (a stage's jobs' wall times, summed) go to the
     manifest.
     """
@@ -148,23 +151,17 @@ def run_paper(
     try:
         paper = compute(config, executor, log)
         results = paper.results
-        # the longest job first: the extension figures, then the paper's, then recordings
+        # the longer job first: the extension figures, then the paper's
         figures = []
         if extension_figures:
             job = executor.submit(timed, render_extension_figures, results)
             figures.append(("extension figures", f"{EXTENSIONS_DIR}/", job))
         figures.insert(0, ("figures", "", executor.submit(timed, render_paper_figures, results)))
-        names = recording_names(results) if recordings else {}
-        job = None
-        if recordings:
-            paths = {key: str(run.file(name)) for key, name in names.items()}
-            job = executor.submit(timed, record_files, paths, config, results, paper.replays)
         write_results(paper, run, log)
-        if job is not None:
-            log.start("recordings")
-            written, paper.timings["recordings"] = job.result()
-            for name in names.values():
-                run.add(name)
+        if recordings:
+            t0 = time.perf_counter()
+            written = write_recordings(paper, run)
+            paper.timings["recordings"] = time.perf_counter() - t0
             log.done("recordings", paper.timings["recordings"], f"{written} recordings")
         for stage, folder, figure_job in figures:
             log.start(stage)

@@ -41,7 +41,7 @@ from sim.model.outcomes import NO_COLLISION, TrialOutcomes
 from sim.model.randomness import TRIAL_BLOCK, TrialDraws
 from sim.model.scenario import CrossingScenario
 
-COMPILE_WORTH = 100_000  # trial-conditions from which compiling pays [trials]
+COMPILE_WORTH = 200_000  # trial-conditions from which loading the kernel pays [trials]
 MORE_STEPS = 8  # steps drawn and run at a time once the first trials may end [steps]
 
 
@@ -181,6 +181,7 @@ class CompiledConditions:
         y = np.empty((conditions, n))
         y[:] = draws.obstacle_y0[i0:i1]
         v = np.ascontiguousarray(draws.obstacle_speed[i0:i1], dtype=float)
+        dy = v * scenario.dt  # as ArrayPhysics: the obstacle's displacement per step [m]
         state = dict(
             y=y,
             moves=np.zeros((conditions, n), dtype=np.int64),
@@ -207,7 +208,7 @@ class CompiledConditions:
                 law["sigma_p"], law["sigma_v"], law["rho"], law["rho_c"], law["phi"],
                 law["phi_c"],
                 w, w + abs(scenario.step_length),
-                v, v * scenario.dt,
+                v, dy,
                 state["y"], state["moves"], state["stops"], state["status"],
                 state["collided"], state["swept"], state["first"], state["steps"],
                 state["latent"],

@@ -97,6 +97,7 @@ class OneTrial:
         self.obstacle_speed = draws.obstacle_speed[j : j + 1]
 
     def normals(self, step: int, trials=None) -> np.ndarray:
+        # a set of one trial: `trials` can only be that trial
         return self.draws.normals(step, np.array([self.j]))
 
 

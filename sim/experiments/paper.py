@@ -10,8 +10,8 @@ command line's (`sim.cli.paper`).
 
 Every stage is cut into jobs that go to the executor it is handed (worker processes, or
 inline): the closed loops (one job, so that one worker loads the compiled engine once),
-each cell of the dependence study, each rho of the open loop and of the calibration study,
-the checks. Jobs are submitted longest first, so that the workers finish together. Every
+each cell of the dependence study, each rho of the open loop, the calibration study, the
+checks. Jobs are submitted longest first, so that the workers finish together. Every
 job is a pure function of the seed and its results are put together in a fixed order, so
 results do not depend on the number of workers or on which job ends first.
 """
@@ -412,10 +412,8 @@ def paper_jobs(config: PaperConfig) -> list[tuple[tuple, object, tuple]]:
     cells = sorted(((m, d) for m in MARGINALS for d in COPULAS), key=_cell_cost, reverse=True)
     jobs = [(("closed loops",), closed_loops, (config,))]
     jobs += [(("dependence", m, d), dependence_cell, (beyond, m, d)) for m, d in cells]
-    jobs += [
-        (("calibration", rho), calibration_stage, (replace(calibration, rho=(rho,)),))
-        for rho in calibration.rho
-    ]
+    # one job: the study is memory-bound, two of its rhos at once would share the bandwidth
+    jobs += [(("calibration",), calibration_stage, (calibration,))]
     parts = openloop_jobs(ol, config.check_rho, config.table_rho, config.response_ratios)
     jobs += [(("openloop", rho), openloop_part, args) for rho, args in parts.items()]
     jobs += [(("analytic",), closed_form_checks, (config,)), (("maps",), extension_maps, (beyond,))]
@@ -445,9 +443,8 @@ def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) 
     timings["openloop"] = wait(*keys)
     openloop = merge_openloop(ol, config.table_rho, {k[1]: done[k] for k in keys})
     log.done("openloop", timings["openloop"], f"{len(openloop['rows'])} rows")
-    keys = [k for k in futures if k[0] == "calibration"]
-    timings["calibration"] = wait(*keys)
-    calibration = [row for k in keys for row in done[k]]
+    timings["calibration"] = wait(("calibration",))
+    calibration = done[("calibration",)]
     log.done("calibration", timings["calibration"], f"{len(calibration)} rows")
     timings["analytic"] = wait(("analytic",))
     checks = done[("analytic",)]

@@ -62,8 +62,8 @@ class BlockNormals:
     run of them is split into calls, so drawing steps [a, b) then [b, c) gives what one
     draw of [a, c) gives: only the steps some trial of the block still needs are drawn,
     straight into one buffer (no per-step copies). Buffers of `BUFFER_STEPS` steps are
-    reused by later blocks once `release`d (`_BUFFERS`): fresh memory costs a page fault
-    per 4 KiB, about a third of the cost of drawing into it.
+    reused by later blocks once `release`d (`_BUFFERS`), since fresh memory costs a page
+    fault per 4 KiB on first use. A buffer's steps beyond `steps` are never read.
     """
 
     def __init__(self, rng: np.random.Generator) -> None:

@@ -272,11 +272,11 @@ def test_cold_first_run_compiles_and_agrees(tmp_path, cli, monkeypatch):
     names = ("oracle", "conformal", "robust", "empirical")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))  # numba's first choice when set
     code, out, err = cli(
-        "closedloop", "--trials", "25000", "--rho", "0.9", "--interface", ",".join(names),
+        "closedloop", "--trials", "25000", "--rho=-0.9,0.9", "--interface", ",".join(names),
         "--format", "json", timeout=120,
     )  # fmt: skip
     assert code == 0, err
     assert any(tmp_path.rglob("*.nbi")), "the kernel was not compiled into the empty cache"
-    config = ClosedLoopConfig(rho=(0.9,), interfaces=names, trials=25000, engine="numpy")
+    config = ClosedLoopConfig(rho=(-0.9, 0.9), interfaces=names, trials=25000, engine="numpy")
     expected = json.loads(json.dumps(closedloop_rows(config, run_closedloop(config))))
     assert json.loads(out)["rows"] == expected
