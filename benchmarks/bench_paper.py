@@ -2,8 +2,11 @@
 
     .venv/bin/python benchmarks/bench_paper.py BASE_CHECKOUT NEW_CHECKOUT [--repeat N]
 
-Also times `composim closedloop` with its defaults (28 conditions x 30,000 trials, start-up
-and numba's kernel load included) in both checkouts and checks their JSON rows are equal.
+Also, in both checkouts: the engine in process, net of start-up (a: one condition of
+30,000 trials, rho = +0.9, oracle; b: the 28 conditions of `composim closedloop`; each
+checkout's fastest batch path, its kernel loaded before timing), and `composim closedloop`
+with its defaults (start-up and numba's kernel load included), checking that the JSON rows
+are equal.
 
 Each checkout must have its venv installed (`make install`). The runs alternate between
 the two checkouts (the order flips every round, so that neither always runs first on a
@@ -35,6 +38,37 @@ def make_paper(checkout: Path) -> tuple[float, dict]:
         sys.exit(f"make paper failed in {checkout}:\n{proc.stderr[-2000:]}")
     manifest = json.loads((checkout / "runs" / "paper" / "manifest.json").read_text())
     return seconds, manifest["timings_s"]
+
+
+ENGINE = """
+import json, time
+import sim.engines.run as run
+from sim.engines import run_batch
+from sim.model.deployment import Condition
+from sim.model.scenario import PAPER_SCENARIO
+KW = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
+engine = "compiled" if "compiled" in getattr(run, "BATCH_PATHS", ()) else "batch"
+rho = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
+names = ("independence", "empirical", "oracle", "robust")
+table = [Condition(r, i, 0.05) for r in rho for i in names]
+cases = {"a": [Condition(0.9, "oracle", 0.05)], "b": table}
+run_batch(cases["a"], 2000, engine=engine, **KW)  # loads the kernel where there is one
+seconds = {}
+for key, conditions in cases.items():
+    t0 = time.perf_counter()
+    run_batch(conditions, 30000, engine=engine, **KW)
+    seconds[key] = time.perf_counter() - t0
+print(json.dumps(seconds))
+"""
+
+
+def engine(checkout: Path) -> dict[str, float]:
+    """(a) and (b) in process in `checkout`: {"a": seconds, "b": seconds}."""
+    python = checkout / ".venv" / "bin" / "python"
+    proc = subprocess.run([str(python), "-c", ENGINE], capture_output=True, text=True, cwd=checkout)
+    if proc.returncode != 0:
+        sys.exit(f"the engine benchmark failed in {checkout}:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout)
 
 
 def closedloop(checkout: Path) -> tuple[float, list]:
@@ -73,6 +107,17 @@ def main() -> None:
             times[key].append(seconds)
             stages[key].append(timings)
             print(f"round {round_ + 1}: {key:4s} {seconds:6.1f} s  (load {load()})", flush=True)
+    engines: dict[str, list[dict]] = {k: [] for k in checkouts}
+    for round_ in range(args.repeat):
+        for key in ["base", "new"] if round_ % 2 == 0 else ["new", "base"]:
+            engines[key].append(engine(checkouts[key]))
+            print(f"round {round_ + 1}: {key:4s} engine {engines[key][-1]}  (load {load()})")
+    for case, label in (("a", "1 condition x 30,000 trials"), ("b", "28 conditions x 30,000")):
+        e = {k: statistics.median(r[case] for r in engines[k]) for k in checkouts}
+        print(
+            f"({case}) engine, {label}, net of start-up: base {1e3 * e['base']:.0f} ms, "
+            f"new {1e3 * e['new']:.0f} ms, {e['base'] / e['new']:.2f}x"
+        )
     cl_times: dict[str, list[float]] = {k: [] for k in checkouts}
     rows = {}
     for round_ in range(args.repeat):
