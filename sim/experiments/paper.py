@@ -8,12 +8,12 @@ holds: results only, so the same seed gives the same bytes) with the replays of 
 instructive trials. Writing the run directory, the figures and the recordings is the
 command line's (`sim.cli.paper`).
 
-Every stage is cut into jobs. The closed loops (one job, so that one worker loads the
-compiled engine once) and each cell of the dependence study go to the executor it is
-handed (worker processes, or inline), longest first, so that the workers finish together;
-meanwhile this process runs the open loop (one job per rho), the calibration study and the
-checks. Every job is a pure function of the seed and its results are put together in a
-fixed order, so results do not depend on the number of workers or on which job ends first.
+Every stage is cut into jobs that go to the executor it is handed (worker processes, or
+inline): the closed loops (one job, so that one worker loads the compiled engine once),
+each cell of the dependence study, each rho of the open loop, the calibration study, the
+checks. Jobs are submitted longest first, so that the workers finish together. Every job
+is a pure function of the seed and its results are put together in a fixed order, so
+results do not depend on the number of workers or on which job ends first.
 """
 
 from __future__ import annotations
@@ -394,35 +394,30 @@ def _cell_cost(cell: tuple[str, str]) -> int:
     return sum(_CELL_COST.get(name.partition(":")[0], 0) for name in cell)
 
 
-def paper_jobs(config: PaperConfig) -> tuple[list, list]:
-    """The run's jobs as (key, function, arguments): those for the executor, longest first,
-    and those this process runs meanwhile (the open loop, the calibration study, the checks:
-    neither numba nor the copulas are loaded here)."""
+def paper_jobs(config: PaperConfig) -> list[tuple[tuple, object, tuple]]:
+    """Every job of the run as (key, function, arguments), longest first."""
     ol, calibration, beyond = config.openloop(), config.calibration(), config.beyond()
     cells = sorted(((m, d) for m in MARGINALS for d in COPULAS), key=_cell_cost, reverse=True)
-    pool = [(("closed loops",), closed_loops, (config,))]
-    pool += [(("dependence", m, d), dependence_cell, (beyond, m, d)) for m, d in cells]
-    pool += [(("maps",), extension_maps, (beyond,))]
+    jobs = [(("closed loops",), closed_loops, (config,))]
+    jobs += [(("dependence", m, d), dependence_cell, (beyond, m, d)) for m, d in cells]
+    # one job: the study is memory-bound, two of its rhos at once would share the bandwidth
+    jobs += [(("calibration",), calibration_stage, (calibration,))]
     parts = openloop_jobs(ol, config.check_rho, config.table_rho, config.response_ratios)
-    here = [(("openloop", rho), openloop_part, args) for rho, args in parts.items()]
-    here += [(("calibration",), calibration_stage, (calibration,))]
-    here += [(("analytic",), closed_form_checks, (config,))]
-    return pool, here
+    jobs += [(("openloop", rho), openloop_part, args) for rho, args in parts.items()]
+    jobs += [(("analytic",), closed_form_checks, (config,)), (("maps",), extension_maps, (beyond,))]
+    return jobs
 
 
 def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) -> PaperRun:
-    """Run every experiment of the paper and those beyond it, as jobs on `executor` and here.
+    """Run every experiment of the paper and those beyond it, as jobs on `executor`.
 
     A stage's time is the sum of its jobs' wall times [s] (their work, wherever it ran).
     """
     log = log or Stages()
     log.start("closedloop")
-    pool, here = paper_jobs(config)
-    futures = {key: executor.submit(timed, fn, *args) for key, fn, args in pool}
+    futures = {key: executor.submit(timed, fn, *args) for key, fn, args in paper_jobs(config)}
     done: dict[tuple, object] = {}
     seconds: dict[tuple, float] = {}
-    for key, fn, args in here:
-        done[key], seconds[key] = timed(fn, *args)
 
     def wait(*keys) -> float:
         for key in keys:
@@ -432,7 +427,7 @@ def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) 
 
     timings: dict[str, float] = {}
     ol = config.openloop()
-    keys = [k for k, _, _ in here if k[0] == "openloop"]
+    keys = [k for k in futures if k[0] == "openloop"]
     timings["openloop"] = wait(*keys)
     openloop = merge_openloop(ol, config.table_rho, {k[1]: done[k] for k in keys})
     log.done("openloop", timings["openloop"], f"{len(openloop['rows'])} rows")
