@@ -192,28 +192,19 @@ def temporal(rows: list[dict], *, label: str = "") -> object:
     return fig
 
 
-EXTENSION_FIGURES = {
-    "coverage_map.png": (coverage_map, "coverage_map"),
-    "budget_guarantee.png": (budget_guarantee, "budget_guarantee"),
-    "dependence.png": (dependence, "dependence"),
-    "temporal.png": (temporal, "temporal"),
-}
-
-
-def render_extension_figure(
-    name: str, extensions: dict[str, list[dict]], results: dict | None = None
-) -> bytes:
-    """One extension figure (a key of `EXTENSION_FIGURES`) as PNG bytes.
+def render_extension_figures(
+    extensions: dict[str, list[dict]], results: dict | None = None
+) -> dict[str, bytes]:
+    """Every extension figure as PNG bytes: file name -> bytes.
 
     `results` (a paper run's results document) labels quick runs on every figure.
     """
     label = results["label"] if results and results.get("protocol") == "quick" else ""
-    draw, study = EXTENSION_FIGURES[name]
-    return to_png(draw(extensions[study], label=label))
-
-
-def render_extension_figures(
-    extensions: dict[str, list[dict]], results: dict | None = None
-) -> dict[str, bytes]:
-    """Every extension figure as PNG bytes: file name -> bytes."""
-    return {name: render_extension_figure(name, extensions, results) for name in EXTENSION_FIGURES}
+    return {
+        "coverage_map.png": to_png(coverage_map(extensions["coverage_map"], label=label)),
+        "budget_guarantee.png": to_png(
+            budget_guarantee(extensions["budget_guarantee"], label=label)
+        ),
+        "dependence.png": to_png(dependence(extensions["dependence"], label=label)),
+        "temporal.png": to_png(temporal(extensions["temporal"], label=label)),
+    }

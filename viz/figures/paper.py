@@ -349,11 +349,6 @@ def to_png(fig: Figure) -> bytes:
     return buffer.getvalue()
 
 
-def render_figure(name: str, results: dict) -> bytes:
-    """One figure of a paper run (a key of `FIGURES`) as PNG bytes."""
-    return to_png(FIGURES[name](results))
-
-
 def render_figures(results: dict) -> dict[str, bytes]:
     """Every figure of a paper run as PNG bytes: file name -> bytes."""
-    return {name: render_figure(name, results) for name in FIGURES}
+    return {name: to_png(draw(results)) for name, draw in FIGURES.items()}
