@@ -115,6 +115,21 @@ def write_recordings(paper: PaperRun, run: RunDirectory) -> int:
     return 3 + len(paper.replays)
 
 
+def render_paper_figures(results: dict) -> dict[str, bytes]:
+    """The paper's figures: name -> PNG bytes (a worker-process job: matplotlib loads, and
+    its fonts and caches warm up, once for the whole set)."""
+    from viz.figures.paper import render_figures
+
+    return render_figures(results)
+
+
+def render_extension_figures(results: dict) -> dict[str, bytes]:
+    """The extension studies' figures: name -> PNG bytes (a worker-process job)."""
+    from viz.figures.extensions import render_extension_figures as render
+
+    return render(results["extensions"], results)
+
+
 def run_paper(
     config: PaperConfig,
     run: RunDirectory,
@@ -126,30 +141,31 @@ def run_paper(
 ) -> PaperRun:
     """Run the reproduction into the run directory `run`; the caller calls `run.finish()`.
 
-    Results do not depend on `workers`. Stage timings go to the manifest.
+    The experiments' jobs, then the figures, run in the worker pool while this process
+    writes the results, tables, report, trials.parquet and the recordings. Results do
+    not depend on `workers`. Stage timings (a stage's jobs' wall times, summed) go to the
+    manifest.
     """
-    from viz.figures.extensions import render_extension_figures
-    from viz.figures.paper import render_figures
-
     log = log or StageLog(quiet=True)
     executor = worker_pool(workers)
     try:
         paper = compute(config, executor, log)
-        figures = [("figures", "", executor.submit(timed, render_figures, paper.results))]
+        results = paper.results
+        # the longer job first: the extension figures, then the paper's
+        figures = []
         if extension_figures:
-            job = executor.submit(
-                timed, render_extension_figures, paper.results["extensions"], paper.results
-            )
+            job = executor.submit(timed, render_extension_figures, results)
             figures.append(("extension figures", f"{EXTENSIONS_DIR}/", job))
+        figures.insert(0, ("figures", "", executor.submit(timed, render_paper_figures, results)))
         write_results(paper, run, log)
         if recordings:
             t0 = time.perf_counter()
             written = write_recordings(paper, run)
             paper.timings["recordings"] = time.perf_counter() - t0
             log.done("recordings", paper.timings["recordings"], f"{written} recordings")
-        for stage, folder, job in figures:
+        for stage, folder, figure_job in figures:
             log.start(stage)
-            pngs, paper.timings[stage] = job.result()
+            pngs, paper.timings[stage] = figure_job.result()
             for name, data in pngs.items():
                 run.write_bytes(f"{folder}{name}", data)
             log.done(stage, paper.timings[stage], ", ".join(pngs))

@@ -127,8 +127,9 @@ class OneTrial:
         self.obstacle_y0 = draws.obstacle_y0[j : j + 1]
         self.obstacle_speed = draws.obstacle_speed[j : j + 1]
 
-    def normals(self, step: int) -> np.ndarray:
-        return self.draws.normals(step)[:, self.j : self.j + 1]
+    def normals(self, step: int, trials=None) -> np.ndarray:
+        # a set of one trial: `trials` can only be that trial
+        return self.draws.normals(step, np.array([self.j]))
 
 
 def run_world_trial(draws, rule: StepRule, scenario: CrossingScenario, on_step=None):

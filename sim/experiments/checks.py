@@ -8,7 +8,6 @@ interface's spread and the finite joint calibration study.
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
 
 from estimators import GaussianErrorLaw, MarginalReport, make_interface
 from estimators.interfaces import Evidence
@@ -67,6 +66,8 @@ def empirical_calibration_spread(n_cal: int, level: float) -> dict:
     The fitted composed variance is s_true^2 X / (n_cal - 1) with X ~ chi2(n_cal - 1), so
     its coverage is 2 Phi(z_c sqrt(X / (n_cal - 1))) - 1 whatever rho is.
     """
+    from scipy import stats  # slow to import (~0.4 s): only the checks that need it load it
+
     df = n_cal - 1
     z = metrics.central_quantile(level)
     law = stats.chi2(df)

@@ -78,7 +78,10 @@ def test_pymunk_world_agrees_with_batch_engine_on_every_trial():
     covered: Counter = Counter()
     for scenario, seed, alpha, trials in AGREEMENT_CASES:
         conditions = [Condition(rho, name, alpha) for rho in AGREEMENT_RHO for name in INTERFACES]
-        reference = batch(conditions, trials, seed=seed, scenario=scenario)
+        reference = batch(conditions, trials, seed=seed, scenario=scenario, engine="numpy")
+        compiled = batch(conditions, trials, seed=seed, scenario=scenario, engine="compiled")
+        for condition, a, b in zip(conditions, reference, compiled, strict=True):
+            assert_same(a, b, f"seed {seed}, {condition}: the batch engine's two paths")
         draws = TrialDraws(seed, 0, trials, scenario)
         rng = np.random.default_rng(seed)
         for condition, o in zip(conditions, reference, strict=True):
@@ -110,10 +113,12 @@ def test_engines_agree_on_timeouts():
     """With max_steps = 33 most stopping trials time out: both engines agree on those too."""
     scenario = dataclasses.replace(PAPER_SCENARIO, max_steps=33)
     conditions = [Condition(0.9, "independence", 0.05), Condition(-0.9, "robust", 0.05)]
-    reference = batch(conditions, 300, seed=8, scenario=scenario)
-    assert reference[1].timed_out.any()
-    for a, b in zip(reference, world(conditions, 300, seed=8, scenario=scenario), strict=True):
-        assert_same(a, b, "timeouts")
+    pymunk_run = world(conditions, 300, seed=8, scenario=scenario)
+    for path in ("numpy", "compiled"):
+        reference = batch(conditions, 300, seed=8, scenario=scenario, engine=path)
+        assert reference[1].timed_out.any()
+        for a, b in zip(reference, pymunk_run, strict=True):
+            assert_same(a, b, f"timeouts, {path}")
 
 
 # ----------------------------------------------------------------------------- randomness
