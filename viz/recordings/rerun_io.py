@@ -303,6 +303,7 @@ def write_recording(
         raise
 
 
+FLUSH_TIMEOUT_S = 30.0  # [s] a recording of composim's takes well under a second to flush
 FOOTER = b"RRF2FOOT"  # how a complete recording file ends (then 4 bytes of version)
 
 
@@ -390,13 +391,16 @@ def _write_stream(tmp: str, application_id: str, recording_id: str, chunks, blue
     stream = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     try:
         stream.save(tmp)
-        with stream:  # on exit: flush, then finalise the file sink (writes the footer)
-            stream.send_chunks(chunks)
-            if layout is not None:
-                # every data message first (they pass through the batcher): a fixed order
-                # in the file; active as well as default: the file's layout is its own
-                stream.flush()
-                send_blueprint(stream, application_id, layout)
+        stream.send_chunks(chunks)
+        if layout is not None:
+            # every data message first (they pass through the batcher): a fixed order in
+            # the file; active as well as default: the file's layout is its own
+            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            send_blueprint(stream, application_id, layout)
+        # What `with stream:` does on exit, with a bounded flush: a file sink that failed
+        # (a full disk) never completes one. Finalising writes the footer.
+        stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        rr.bindings.finalize_deferred_sinks(recording=stream.to_native())
     except BaseException:
         # a sink that failed (a full disk) would stay among the streams the SDK flushes,
         # and fail every later write in this process: detach it first
