@@ -319,15 +319,14 @@ def test_an_interrupted_write_never_leaves_a_complete_looking_file(tmp_path, mon
     fresh = tmp_path / "new" / "trial.rrd"
     with pytest.raises(error):
         record_trial(fresh, r)
-    assert not fresh.exists()
-    assert list(fresh.parent.iterdir()) == []  # no temporary left behind
+    assert not fresh.parent.exists()  # nothing is created before the drawing is done
     old = tmp_path / "old.rrd"
     old.write_bytes(b"previous recording")
     calls.clear()
     with pytest.raises(error):
         record_trial(old, r)
     assert old.read_bytes() == b"previous recording"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["new", "old.rrd"]
+    assert [p.name for p in tmp_path.iterdir()] == ["old.rrd"]  # no temporary left behind
 
 
 def test_write_recording_replaces_only_on_success(tmp_path):

@@ -18,11 +18,8 @@ every byte before the footer apart from those ids, is the same for the same reco
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
-import os
-import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +32,7 @@ from rerun.chunk import Chunk
 
 from sim.errors import UsageError
 from sim.io.ownership import check_regular_target
+from sim.io.rundir import atomic_write_bytes
 from viz.recordings.palette import ALPHA, TRUTH, interface_color
 
 __all__ = [
@@ -267,64 +265,56 @@ def write_recording(
         recording_id: Recording id (default: from the application id and the file name);
             see `content_id`.
 
-    On any exception (including KeyboardInterrupt) the temporary file is removed and the
-    final path is left as it was: an interrupted write never looks complete.
+    The recording is encoded in memory, then written as any results file is (a temporary
+    file in the same directory, fsync, rename): the SDK never writes to the disk, so a
+    full disk is one `OutputError` and leaves nothing behind. On any exception (including
+    KeyboardInterrupt) the final path is left as it was.
 
     Raises:
-        UsageError: the directory cannot be created or written, the file system did not
-            take the recording (full or read-only), or `path` is not a regular file.
+        UsageError: the directory cannot be created or written, or `path` is not a
+            regular file.
+        OutputError: the file system did not take the recording (full or read-only).
     """
     path = Path(path)
     recording_id = recording_id or content_id(application_id, path.name)
+    check_regular_target(path)  # refused before anything is drawn
+    chunks = ChunkLog(recording_id)
+    log(chunks)  # everything is drawn before a stream exists
+    data = encode_recording(application_id, recording_id, chunks.chunks, blueprint)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+        atomic_write_bytes(path, data)
     except OSError as exc:  # an unwritable place is bad input, not an internal failure
         raise UsageError(f"cannot write recording '{path}' ({exc.strerror})") from None
-    os.close(fd)
+
+
+FLUSH_TIMEOUT_S = 30.0  # [s] a recording of composim's encodes in well under a second
+FOOTER = b"RRF2FOOT"  # how a complete recording ends (then 4 bytes of version)
+
+
+def encode_recording(application_id: str, recording_id: str, chunks, blueprint) -> bytes:
+    """The .rrd bytes of `chunks` and the layout `blueprint` (None: no layout)."""
+    layout = None if blueprint is None else blueprint_chunks(blueprint, recording_id)
+    # send_properties=False: no start time (a wall-clock value) in the file
+    stream = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
-        chunks = ChunkLog(recording_id)
-        log(chunks)  # everything is drawn before a stream exists
-        try:
-            _write_stream(tmp, application_id, recording_id, chunks.chunks, blueprint)
-        except RuntimeError as exc:
-            # A file sink stopped on a failed write: this one's, or an earlier recording's
-            # (the SDK raises that again at every later cleanup); the file tells which.
-            if "File-writer" not in str(exc):
-                raise
-        if not _has_footer(tmp):  # the sink logs a failed write, but need not raise
-            raise _refused(path, tmp)
-        check_regular_target(path)  # never renamed over a link, a device or a FIFO
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-FLUSH_TIMEOUT_S = 30.0  # [s] a recording of composim's takes well under a second to flush
-FOOTER = b"RRF2FOOT"  # how a complete recording file ends (then 4 bytes of version)
-
-
-def _has_footer(tmp: str) -> bool:
-    with open(tmp, "rb") as f:
-        f.seek(0, os.SEEK_END)
-        f.seek(max(f.tell() - 12, 0))
-        return FOOTER in f.read()
-
-
-def _refused(path: Path, tmp: str) -> UsageError:
-    """The one-line error of a recording the file system did not take in full."""
-    try:
-        read_only = bool(os.statvfs(tmp).f_flag & os.ST_RDONLY)
-    except OSError:
-        read_only = False
-    reason = "read-only file system" if read_only else "no space left on device, or a quota"
-    return UsageError(
-        f"cannot write recording '{path}' ({reason}); no partial file is left (a run "
-        "directory stays marked incomplete): make room, then run again"
-    )
+        sink = stream.binary_stream()
+        stream.send_chunks(chunks)
+        if layout is not None:
+            # every data message first (they pass through the batcher): a fixed order in
+            # the file; active as well as default: the file's layout is its own
+            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            send_blueprint(stream, application_id, layout)
+        stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        rr.bindings.finalize_deferred_sinks(recording=stream.to_native())  # the footer
+        data = sink.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
+        stream.disconnect()
+    finally:
+        del stream
+        # frees the native threads of streams no longer referenced (2 per stream)
+        rr.bindings.flush_and_cleanup_orphaned_recordings()
+    if FOOTER not in data[-12:]:
+        raise RuntimeError(f"the Rerun SDK encoded recording '{recording_id}' without a footer")
+    return data
 
 
 def blueprint_chunks(blueprint: rrb.Blueprint, key: str) -> list[Chunk]:
@@ -377,37 +367,3 @@ def send_blueprint(stream: rr.RecordingStream, application_id: str, chunks: list
     finally:
         helper.disconnect()
         del helper
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _write_stream(tmp: str, application_id: str, recording_id: str, chunks, blueprint) -> None:
-    layout = None if blueprint is None else blueprint_chunks(blueprint, recording_id)
-    # send_properties=False: no start time (a wall-clock value) in the file
-    stream = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
-    try:
-        stream.save(tmp)
-        stream.send_chunks(chunks)
-        if layout is not None:
-            # every data message first (they pass through the batcher): a fixed order in
-            # the file; active as well as default: the file's layout is its own
-            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            send_blueprint(stream, application_id, layout)
-        # What `with stream:` does on exit, with a bounded flush: a file sink that failed
-        # (a full disk) never completes one. Finalising writes the footer.
-        stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        rr.bindings.finalize_deferred_sinks(recording=stream.to_native())
-    except BaseException:
-        # a sink that failed (a full disk) would stay among the streams the SDK flushes,
-        # and fail every later write in this process: detach it first
-        with contextlib.suppress(Exception):
-            stream.disconnect()
-        raise
-    finally:
-        del stream
-        # frees the native threads of streams no longer referenced (2 per stream)
-        rr.bindings.flush_and_cleanup_orphaned_recordings()
