@@ -76,6 +76,14 @@ def batch_engine(
     return lambda draws: [run_one(draws, rule, scenario) for rule in rules]
 
 
+def load_compiled_kernel() -> None:
+    """Load the compiled kernel into this process (when numba is installed): from then on
+    every batch here runs compiled, whatever its size. For a process about to run many
+    batches each below `COMPILE_WORTH` (a sweep's tasks) whose sum is worth the load."""
+    if _has_numba():
+        import sim.engines.kernel  # noqa: F401  (batch_engine looks for it in sys.modules)
+
+
 def _has_numba() -> bool:
     return importlib.util.find_spec("numba") is not None
 

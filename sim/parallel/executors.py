@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from sim.errors import UsageError
 from sim.parallel.pool import abandon, end_descendants, process_pool, start_helpers
-from sim.parallel.tasks import Task, TaskResult, execute_task
+from sim.parallel.tasks import Task, TaskResult, execute_task, trial_conditions
 
 IN_FLIGHT_PER_WORKER = 2  # tasks submitted ahead per worker (bounds driver memory)
 
@@ -76,15 +76,25 @@ def run_tasks(
     Args:
         client: For `--scheduler`, the Client of `connect_scheduler` (the caller closes it).
     """
+    tasks = list(tasks)
+    compiled = compiled_pays(tasks, 1 if executor.kind == "serial" else executor.workers)
     if executor.kind == "serial":
         for task in tasks:
-            on_done(task, execute_task(task))
+            on_done(task, execute_task(task, compiled))
     elif executor.kind == "processes":
-        _run_processes(list(tasks), executor.workers, on_done, log)
+        _run_processes(tasks, executor.workers, on_done, log, compiled)
     elif executor.kind == "dask":
-        _run_dask(iter(tasks), executor, on_done, client)
+        _run_dask(iter(tasks), executor, on_done, client, compiled)
     else:
         raise ValueError(f"unknown executor '{executor.kind}'")
+
+
+def compiled_pays(tasks: list[Task], workers: int) -> bool:
+    """Whether each of `workers` processes runs enough closed-loop trial-conditions of
+    `tasks` for loading the compiled kernel to pay (a task alone is usually too small)."""
+    from sim.engines.compiled import COMPILE_WORTH
+
+    return sum(map(trial_conditions, tasks)) >= COMPILE_WORTH * max(1, workers)
 
 
 def _mp_context():
@@ -98,7 +108,7 @@ def _mp_context():
     return multiprocessing.get_context("spawn")
 
 
-def _run_processes(tasks: list[Task], workers: int, on_done, log) -> None:
+def _run_processes(tasks: list[Task], workers: int, on_done, log, compiled: bool) -> None:
     """Tasks on a pool of `workers` processes; a pool whose worker died is replaced, and on
     an interrupt or failure the workers are ended at once (what is finished stays)."""
     from concurrent.futures import FIRST_COMPLETED, wait
@@ -117,7 +127,7 @@ def _run_processes(tasks: list[Task], workers: int, on_done, log) -> None:
                 while queue and not broken and len(running) < limit:
                     task = queue.popleft()
                     try:
-                        running[pool.submit(execute_task, task)] = task
+                        running[pool.submit(execute_task, task, compiled)] = task
                     except BrokenProcessPool:
                         queue.appendleft(task)
                         broken = True
@@ -272,17 +282,17 @@ def abandon_dask() -> None:
     end_descendants()
 
 
-def _run_dask(tasks, executor: Executor, on_done, client=None) -> None:
+def _run_dask(tasks, executor: Executor, on_done, client, compiled: bool) -> None:
     import dask
 
     if client is not None or executor.scheduler is not None:
-        _dask_tasks(tasks, executor, on_done, client)
+        _dask_tasks(tasks, executor, on_done, client, compiled)
         return
     with dask.config.set(cluster_settings()):
-        _dask_tasks(tasks, executor, on_done, None)
+        _dask_tasks(tasks, executor, on_done, None, compiled)
 
 
-def _dask_tasks(tasks, executor: Executor, on_done, client) -> None:
+def _dask_tasks(tasks, executor: Executor, on_done, client, compiled: bool) -> None:
     import uuid
 
     from distributed import Client, as_completed
@@ -302,7 +312,7 @@ def _dask_tasks(tasks, executor: Executor, on_done, client) -> None:
         def submit(task: Task):
             key = f"composim-sweep-{token}-{task.task_id}"
             pending[key] = task
-            return client.submit(execute_task, task, key=key, pure=False)
+            return client.submit(execute_task, task, compiled, key=key, pure=False)
 
         # with_results: results are gathered in the background while on_done writes
         completed = as_completed(

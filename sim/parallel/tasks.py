@@ -83,9 +83,26 @@ def plan_tasks(sweep: Sweep, chunk_trials: int, with_trials: bool = True) -> lis
     ]
 
 
-def execute_task(task: Task) -> TaskResult:
-    """Run one task (in any process: it depends on nothing but the task)."""
+def trial_conditions(task: Task) -> int:
+    """The closed-loop trial-conditions a task runs (0 for the other experiments)."""
+    if task.experiment != "closedloop":
+        return 0
+    return task.trials * len(task.config.conditions())
+
+
+def execute_task(task: Task, compiled: bool = False) -> TaskResult:
+    """Run one task (in any process: its result depends on nothing but the task).
+
+    Args:
+        compiled: Load the compiled kernel first (see `load_compiled_kernel`): the process
+            runs enough tasks for the load to pay. The result is the same either way.
+    """
     from sim import __version__
+
+    if compiled:
+        from sim.engines.run import load_compiled_kernel
+
+        load_compiled_kernel()
 
     record = {
         "task": task.task_id,

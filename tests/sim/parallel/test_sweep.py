@@ -1,8 +1,8 @@
 """Parameter sweeps: sweep files, bit-identical results on every executor, resume, bad input.
 
-Tests that start a Dask cluster have `dask` in their name; the tests that kill a process
-(the driver with SIGKILL, or a Dask worker) have `killed` in their name. Deselect them with
-`pytest -k "not dask and not killed"`.
+Tests that start a Dask cluster are marked `dask`; the tests that kill a process (the driver
+with SIGKILL, or a Dask worker) are marked `signals`. Deselect them with
+`pytest -m "not dask and not signals"`.
 """
 
 from __future__ import annotations
@@ -437,6 +437,7 @@ def test_processes_give_identical_results(reference, files, tmp_path):
         assert part.read_bytes() == (out / "trials" / part.name).read_bytes()
 
 
+@pytest.mark.dask
 def test_dask_local_cluster_gives_identical_results(reference, files, tmp_path):
     out = tmp_path / "dask"
     proc = composim(
@@ -531,6 +532,7 @@ def test_resume_recomputes_a_tampered_openloop_row(edit, tmp_path, capsys):
     assert (out / "results.csv").read_bytes() == truth
 
 
+@pytest.mark.signals
 def test_killed_driver_then_resume_equals_an_uninterrupted_run(files, long_reference, tmp_path):
     out = tmp_path / "killed"
     args = ("sweep", files["long"], "--out", out, "--chunk-trials", 1024)
@@ -556,6 +558,8 @@ def test_killed_driver_then_resume_equals_an_uninterrupted_run(files, long_refer
     assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
 
 
+@pytest.mark.dask
+@pytest.mark.signals
 def test_dask_worker_killed_mid_run_is_survived(files, long_reference, tmp_path):
     import psutil
     from distributed import Client
@@ -588,3 +592,22 @@ def test_dask_worker_killed_mid_run_is_survived(files, long_reference, tmp_path)
     finally:
         cluster.close()
     assert_same_results(out, long_reference)
+
+
+def test_the_compiled_kernel_is_loaded_where_a_process_runs_enough_trial_conditions(tmp_path):
+    """A task alone is below COMPILE_WORTH; the kernel is loaded when the tasks a process
+    runs add up to it (all of them serially, a share of them on each worker)."""
+    from sim.engines.compiled import COMPILE_WORTH
+    from sim.parallel.executors import compiled_pays
+    from sim.parallel.tasks import trial_conditions
+
+    path = tmp_path / "s.toml"
+    path.write_text(
+        'experiment = "closedloop"\n[params]\ntrials = 30000\n'
+        '[grid]\nrho = [-0.9, -0.3, 0.3, 0.9]\ninterface = ["independence", "oracle"]\n'
+    )
+    tasks = plan_tasks(load_sweep(path), 32768)
+    assert [trial_conditions(t) for t in tasks] == [30000] * 8  # each below COMPILE_WORTH
+    assert 30000 < COMPILE_WORTH <= 240_000 < 2 * COMPILE_WORTH
+    assert compiled_pays(tasks, 1) and not compiled_pays(tasks, 2)
+    assert not compiled_pays(tasks[:1], 1)
