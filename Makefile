@@ -19,8 +19,12 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# The test files run in parallel, one process per core (pytest-xdist); a file's tests
+# share one process, so its module fixtures are built once. PYTHONDONTWRITEBYTECODE is
+# cleared so that pytest's rewritten test modules are cached (in the ignored __pycache__/)
+# instead of rewritten by every process of every run.
 test: lint
-	$(BIN)/python -m pytest
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -n auto --dist loadfile
 
 paper: install
 	$(BIN)/composim paper --out runs/paper --force

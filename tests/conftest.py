@@ -37,3 +37,26 @@ def cli_many():
             return list(pool.map(lambda args: _run_cli(*args, timeout=timeout), arg_lists))
 
     return run_all
+
+
+# The longest test files (about 10-50 s each, measured with --durations=0), longest first.
+# With one process per core (`make test`), the file that starts last ends the run: these
+# start first, the many short files fill in after them. Only the order of files changes.
+LONGEST_FILES = (
+    "test_reliability.py",
+    "test_sweep.py",
+    "test_closedloop.py",
+    "test_paper.py",
+    "test_recordings.py",
+    "test_readme.py",
+    "test_compiled.py",
+    "test_audit.py",
+    "test_hostile.py",
+    "test_extensions.py",
+    "test_data_safety.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: within a file

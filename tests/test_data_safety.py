@@ -502,6 +502,7 @@ def test_a_run_that_fails_in_this_process_gives_its_lock_up(tmp_path, capsys, mo
     assert status == 0, err
 
 
+@pytest.mark.signals
 def test_killed_writer_leaves_no_lock_in_its_forked_workers(tmp_path, capsys):
     """`paper` forks worker processes while it holds the lock; killed, its workers (still
     alive for a moment) do not keep the directory locked."""

@@ -14,8 +14,8 @@ Each section proves one promise of the README's GUARANTEES:
 - a run directory, a sweep file or a log is data: nothing in it is executed, and no file
   name in it reaches outside the run directory.
 
-Tests that start processes and send them signals have `interrupt` in their name; tests that
-start a Dask cluster have `dask` in their name.
+Tests that start processes and send them signals are marked `signals`; tests that start a
+Dask cluster are marked `dask` (`pytest -m "not dask and not signals"` leaves them out).
 """
 
 from __future__ import annotations
@@ -657,33 +657,43 @@ def test_existing_outputs_are_never_replaced_without_force(case, tmp_path, capsy
 # ----------------------------------------------------------------------------- interruption
 
 
-def _descendants(pid: int) -> set[int]:
+Proc = tuple[int, int]  # (pid, start time in clock ticks): a process, not a reusable number
+
+
+def _stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state first), or None."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def _descendants(pid: int) -> set[Proc]:
     """Every live descendant of `pid`, from /proc."""
-    children: dict[int, list[int]] = {}
+    children: dict[int, list[Proc]] = {}
     for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        if fields[0] != "Z":
-            children.setdefault(int(fields[1]), []).append(int(entry))
+        if entry.isdigit() and (fields := _stat(int(entry))) and fields[0] != "Z":
+            children.setdefault(int(fields[1]), []).append((int(entry), int(fields[19])))
     found, todo = set(), [pid]
     while todo:
         for child in children.get(todo.pop(), []):
             found.add(child)
-            todo.append(child)
+            todo.append(child[0])
     return found
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
+def _alive(proc: Proc) -> bool:
+    """The process runs (not a zombie), and its pid was not given to another since."""
+    fields = _stat(proc[0])
+    return fields is not None and fields[0] != "Z" and int(fields[19]) == proc[1]
+
+
+def _left_alive(procs, within_s: float) -> list[Proc]:
+    """The processes of `procs` still alive after waiting up to `within_s` for them."""
+    deadline = time.monotonic() + within_s
+    while (left := [p for p in procs if _alive(p)]) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return left
 
 
 class Started:
@@ -698,7 +708,7 @@ class Started:
             cwd=cwd,
             start_new_session=True,
         )
-        self.seen: set[int] = set()
+        self.seen: set[Proc] = set()
 
     def wait_for(self, condition, timeout=120.0, what="the run to start"):
         deadline = time.monotonic() + timeout
@@ -725,9 +735,10 @@ class Started:
     def end(self) -> None:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(self.proc.pid, signal.SIGKILL)
-        for pid in self.seen:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+        for proc in self.seen:
+            if _alive(proc):  # never a later process that was given the same pid
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(proc[0], signal.SIGKILL)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.communicate(timeout=30)
 
@@ -744,6 +755,7 @@ def started(*args, **kwargs):
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 SIGNALS = pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["INT", "TERM"])
 GRACE_S = 2.0  # [s] from the signal to the exit, with margin for a loaded machine
+STOP_S = 1.0  # [s] from composim's exit until none of its processes is left
 
 
 def _status(run_dir: Path) -> str:
@@ -760,12 +772,12 @@ def assert_interrupted(run: Started, out: Path, signum, status, seconds, err):
     assert sum(line.startswith("composim: ") for line in lines) == 1, err
     assert _status(out) == "incomplete"
     assert not list(out.rglob("*.part")), "a temporary file was left behind"
-    time.sleep(0.2)
-    left = [pid for pid in run.seen if _alive(pid)]
+    left = _left_alive(run.seen, STOP_S)
     assert not left, f"processes of the run are still alive: {left}"
 
 
 @SIGNALS
+@pytest.mark.signals
 def test_interrupt_closedloop_run_directory(signum, tmp_path):
     out = tmp_path / "run"
     with started("closedloop", "--trials", "2000000", "--out", out) as run:
@@ -776,6 +788,7 @@ def test_interrupt_closedloop_run_directory(signum, tmp_path):
 
 
 @SIGNALS
+@pytest.mark.signals
 def test_interrupt_paper_ends_its_worker_processes(signum, tmp_path):
     """The paper's worker processes end with it (a pool would wait for their work)."""
     out = tmp_path / "paper"
@@ -787,6 +800,7 @@ def test_interrupt_paper_ends_its_worker_processes(signum, tmp_path):
         assert_interrupted(run, out, signum, status, seconds, err)
 
 
+@pytest.mark.signals
 def test_interrupt_paper_from_a_terminal(tmp_path):
     """Ctrl-C in a terminal signals the whole process group: the workers stay quiet (no
     KeyboardInterrupt traceback each) and end with the driver."""
@@ -804,6 +818,7 @@ def test_interrupt_paper_from_a_terminal(tmp_path):
         assert err.count("composim: interrupted") == 1, err
 
 
+@pytest.mark.signals
 def test_killed_paper_driver_takes_its_workers_with_it(tmp_path):
     """SIGKILL of `composim paper` (no handler runs): its workers end within moments, also
     while the dead driver is not yet reaped by its parent (a zombie still answers kill 0)."""
@@ -815,10 +830,7 @@ def test_killed_paper_driver_takes_its_workers_with_it(tmp_path):
         workers = _descendants(run.proc.pid)
         run.seen |= workers
         os.kill(run.proc.pid, signal.SIGKILL)  # the driver only, left unreaped
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and [p for p in workers if _alive(p)]:
-            time.sleep(0.05)
-        left = [p for p in workers if _alive(p)]
+        left = _left_alive(workers, 5.0)
         assert not left, f"workers still alive 5 s after the driver was killed: {left}"
 
 
@@ -860,6 +872,7 @@ def sweep_reference(tmp_path_factory) -> dict:
     [("serial", signal.SIGINT), ("processes", signal.SIGTERM)],
     ids=["serial-INT", "processes-TERM"],
 )
+@pytest.mark.signals
 def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path, capsys):
     """An interrupted sweep is incomplete, keeps its finished tasks and resumes to the same
     results as a run that was never interrupted."""
@@ -928,6 +941,7 @@ rho = [-0.9, 0.9]
 """  # 2 tasks of a million trials: about half a minute each on a core
 
 
+@pytest.mark.signals
 def test_interrupt_processes_sweep_does_not_wait_for_running_tasks(tmp_path):
     """Ctrl-C while the workers hold tasks of half a minute: the workers are ended at
     once (a pool's shutdown would wait for the tasks), exit 130 within about a second."""
@@ -944,6 +958,8 @@ def test_interrupt_processes_sweep_does_not_wait_for_running_tasks(tmp_path):
     assert _tasks_done(out) == 0
 
 
+@pytest.mark.dask
+@pytest.mark.signals
 def test_interrupt_dask_sweep_while_the_cluster_starts(sweep_reference, tmp_path):
     """Ctrl-C while the local Dask cluster starts: exit 130, one line, no worker left."""
     out = tmp_path / "sweep"
@@ -969,7 +985,9 @@ INTERRUPT_MOMENTS_S = {
 HOW = ((signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True))
 
 
-def _interrupt_at(moment: float, signum, group: bool, args) -> tuple[Started, int, float, str]:
+def _interrupt_at(moment: float, signum, group: bool, args) -> tuple[int, float, str, list]:
+    """Signal a run `moment` s after its start: (exit status, seconds from the signal to
+    the exit, stderr, its processes still alive STOP_S after the exit)."""
     with started(*args) as run:
         time.sleep(moment)
         if group:
@@ -980,8 +998,7 @@ def _interrupt_at(moment: float, signum, group: bool, args) -> tuple[Started, in
             status, seconds = run.proc.returncode, time.monotonic() - t0
         else:
             status, seconds, err = run.interrupt(signum)
-        time.sleep(0.2)
-        return run, status, seconds, err
+        return status, seconds, err, _left_alive(run.seen, STOP_S)  # before end() kills
 
 
 def _started_python_only(status: int, err: str) -> bool:
@@ -996,6 +1013,8 @@ def _started_python_only(status: int, err: str) -> bool:
     )
 
 
+@pytest.mark.dask
+@pytest.mark.signals
 def test_interrupt_at_any_moment_is_one_line_and_exit_130(sweep_reference, tmp_path):
     """SIGINT or SIGTERM at any moment of a sweep on worker processes or Dask: the exit
     status of the signal, within about a second, one line and no traceback (also not from
@@ -1012,27 +1031,37 @@ def test_interrupt_at_any_moment_is_one_line_and_exit_130(sweep_reference, tmp_p
         ended = list(pool.map(lambda r: _interrupt_at(r[0], r[1], r[2], r[4]), runs))
     problems, interrupted = [], 0
     for (moment, signum, group, out, args), result in zip(runs, ended, strict=True):
-        run, status, seconds, err = result
+        status, seconds, err, left = result
         if status == 0 or _started_python_only(status, err):
             continue  # finished before the signal, or the signal came before composim did
         interrupted += 1
         lines = err.strip().splitlines()
         word = "terminated" if signum == signal.SIGTERM else "interrupted"
-        ok = (
-            status == EXIT_STATUS[signum]
-            and seconds < GRACE_S
-            and all(line.startswith(("sweep: ", "composim: ")) for line in lines)
-            and sum(line.startswith("composim: ") for line in lines) == 1
-            and lines[-1].startswith(f"composim: {word}")
-            and not (out.exists() and _status(out) != "incomplete")
-            and not list(out.rglob("*.part"))
-            and not [pid for pid in run.seen if _alive(pid)]
-        )
-        if not ok:
+        failed = [
+            what
+            for what, ok in (
+                (f"exit status {EXIT_STATUS[signum]}", status == EXIT_STATUS[signum]),
+                (f"exit within {GRACE_S} s", seconds < GRACE_S),
+                (
+                    "sweep progress or composim lines only",
+                    all(line.startswith(("sweep: ", "composim: ")) for line in lines),
+                ),
+                ("one composim line", sum(line.startswith("composim: ") for line in lines) == 1),
+                (f"'composim: {word}' last", lines and lines[-1].startswith(f"composim: {word}")),
+                (
+                    "run directory incomplete or absent",
+                    not out.exists() or _status(out) == "incomplete",
+                ),
+                ("no temporary file", not list(out.rglob("*.part"))),
+                (f"no process left {STOP_S} s after the exit (left: {left})", not left),
+            )
+            if not ok
+        ]
+        if failed:
             how = f"{signal.Signals(signum).name}{' to the group' if group else ''}"
             problems.append(
-                f"{args[7]} at {moment} s ({how}): exit {status} after {seconds:.2f} s: "
-                f"{err[-600:]}"
+                f"{args[7]} at {moment} s ({how}): exit {status} after {seconds:.2f} s; "
+                f"not met: {'; '.join(failed)}; stderr: {err[-600:]}"
             )
     assert not problems, "\n".join(problems)
     assert interrupted >= len(runs) // 2, "too few runs were interrupted"
@@ -1287,6 +1316,7 @@ def _address(hex_address: str) -> str:
 LOOPBACK = ("127.0.0.1", "::1", "::ffff:127.0.0.1")
 
 
+@pytest.mark.dask
 def test_dask_local_cluster_listens_on_loopback_only(sweep_reference, tmp_path):
     """Scheduler, nannies and workers of `sweep --executor dask` bind 127.0.0.1 only."""
     out = tmp_path / "sweep"
@@ -1304,7 +1334,7 @@ def test_dask_local_cluster_listens_on_loopback_only(sweep_reference, tmp_path):
         "24576",  # 4 tasks: the cluster is what is looked at
     ) as run:
         while run.proc.poll() is None:
-            pids = {run.proc.pid} | _descendants(run.proc.pid)
+            pids = {run.proc.pid} | {pid for pid, _ in _descendants(run.proc.pid)}
             seen |= set(_listening(pids))
             time.sleep(0.05)
         assert run.proc.returncode == 0, run.proc.stderr.read()
@@ -1312,6 +1342,7 @@ def test_dask_local_cluster_listens_on_loopback_only(sweep_reference, tmp_path):
     assert all(address in LOOPBACK for _, address, _ in seen), seen
 
 
+@pytest.mark.dask
 def test_dask_local_cluster_refuses_clients_without_its_certificate():
     """composim's local cluster speaks TLS with mutual authentication under a certificate
     made for it: another local user can reach its ports but not submit work, neither in
@@ -1360,6 +1391,7 @@ for argv in runs:
 """
 
 
+@pytest.mark.dask
 def test_no_command_connects_beyond_loopback(tmp_path):
     """Every command, traced by strace (children too): connect() and bind() only on
     loopback. Rerun's recordings are native code, which a Python-level check would miss."""

@@ -214,13 +214,14 @@ def test_many_recordings_do_not_grow_threads_or_memory(tmp_path):
     from dataclasses import replace
 
     r = replay(["independence"], scenario=replace(PAPER_SCENARIO, max_steps=10))
-    for i in range(20):  # warm up allocators and caches
+    for i in range(10):  # warm up allocators and caches
         record_trial(tmp_path / f"r{i % 4}.rrd", r)
     threads, rss = _status("Threads"), _status("VmRSS")
-    for i in range(200):
+    n = 60  # a leaked stream keeps 2 threads and about 1 MB: 120 threads, 60 MB
+    for i in range(n):
         record_trial(tmp_path / f"r{i % 4}.rrd", r)
     assert _status("Threads") <= threads
-    assert _status("VmRSS") - rss < 20 * 1024  # [kB]: well under 0.1 MB per recording
+    assert _status("VmRSS") - rss < n * 100  # [kB]: under 0.1 MB per recording
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r0.rrd", "r1.rrd", "r2.rrd", "r3.rrd"]
     assert trial_entities(["independence"]) <= RecordingData(tmp_path / "r3.rrd").entities
 

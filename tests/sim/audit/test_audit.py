@@ -6,6 +6,7 @@ synthetic logs; the count must lie in the central 99.9% range of Binomial(REPS, 
 
 import hashlib
 import json
+import signal
 from dataclasses import replace
 
 import numpy as np
@@ -18,6 +19,7 @@ from estimators.interfaces import Budget, Independence, Oracle, Robust
 from estimators.modules import MarginalReport
 from sim import audit
 from sim.audit import coverage
+from sim.cli import main
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.io.formats import to_json
 
@@ -436,24 +438,19 @@ BAD_INPUT = {
 }
 
 
-@pytest.fixture(scope="module")
-def bad_input_results(cli_many, tmp_path_factory):
-    """Every BAD_INPUT case, each in its own directory, run a few subprocesses at a time."""
-    root = tmp_path_factory.mktemp("bad-input")
-    arg_lists = []
-    for case, (make_args, _) in BAD_INPUT.items():
-        (root / case).mkdir()
-        arg_lists.append(tuple(make_args(root / case)))
-    return dict(zip(BAD_INPUT, cli_many(arg_lists), strict=True))
-
-
 @pytest.mark.parametrize("case", list(BAD_INPUT))
-def test_cli_bad_input_is_one_clear_line(bad_input_results, case):
-    """Exit 2, one line `composim: error: ...` naming the problem, no traceback."""
-    status, stdout, err = bad_input_results[case]
+def test_cli_bad_input_is_one_clear_line(case, tmp_path, capsys):
+    """Exit 2, one line `composim: error: ...` naming the problem, no traceback (in this
+    process; tests/test_reliability.py runs bad input in real processes)."""
+    make_args, expected = BAD_INPUT[case]
+    handler = signal.getsignal(signal.SIGTERM)
+    try:
+        status = main(make_args(tmp_path))
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    stdout, err = capsys.readouterr()
     assert status == 2, err
     assert err.startswith("composim: error: ") and err.count("\n") == 1, err
-    expected = BAD_INPUT[case][1]
     for message in (expected,) if isinstance(expected, str) else expected:
         assert message in err, err
     assert "Traceback" not in err and stdout == ""

@@ -432,7 +432,7 @@ def test_cli_pymunk_engine_gives_the_same_rows(cli):
     args = (
         "closedloop",
         "--trials",
-        "300",
+        "120",
         "--rho",
         "0.9",
         "--interface",

@@ -14,6 +14,7 @@ LINUX = sys.platform.startswith("linux")
 
 @pytest.mark.skipif(not LINUX, reason="PR_SET_PDEATHSIG is Linux's")
 @pytest.mark.parametrize("method", ["fork", "forkserver"])
+@pytest.mark.signals
 def test_workers_are_killed_by_the_kernel_when_their_parent_ends(method):
     """Each worker asks for SIGKILL at its parent's death (the driver for a fork, the
     forkserver, which ends with the driver, otherwise)."""
