@@ -176,6 +176,24 @@ class Copula:
             return (m - np.log(inner) + np.log1p(-np.exp(-theta))) / theta
         raise AssertionError(self.kind)
 
+    def cdf_grid(self, theta: float, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """C(u_i, v_j) of the Archimedean copulas on the grid u x v, shape (len(u), len(v)).
+
+        Bit for bit `cdf(theta, U, V)` of the meshgrid (U, V). For Clayton and Gumbel each
+        term that depends on one axis only (u^-theta, (-ln u)^theta) is computed once per
+        grid line and broadcast: the same operation on the same operand as cell by cell,
+        one transcendental function per cell instead of three.
+        """
+        u = np.asarray(u, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if self.kind == "clayton":
+            return ((u ** (-theta))[:, None] + (v ** (-theta))[None, :] - 1.0) ** (-1.0 / theta)
+        if self.kind == "gumbel":
+            a, b = (-np.log(u)) ** theta, (-np.log(v)) ** theta
+            return np.exp(-((a[:, None] + b[None, :]) ** (1.0 / theta)))
+        uu, vv = np.meshgrid(u, v, indexing="ij")  # Frank's terms mix both axes
+        return self.cdf(theta, uu, vv)
+
 
 def _gumbel_pair(theta: float, s: np.ndarray, t: np.ndarray):
     """Gumbel pair by the Kendall-distribution method (Genest & Rivest 1993).
@@ -317,9 +335,8 @@ def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
         a, b = _standardised(marginal, copula, theta, z[0], z[1])
         return float(np.sum(w * a * b) - np.sum(w * a) * np.sum(w * b))
     u, dx = _hoeffding_grid(marginal)
-    uu, vv = np.meshgrid(u, u, indexing="ij")
     with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
-        excess = copula.cdf(theta, uu, vv) - uu * vv
+        excess = copula.cdf_grid(theta, u, u) - np.multiply.outer(u, u)
     return float(dx @ np.nan_to_num(excess) @ dx)
 
 

@@ -326,3 +326,25 @@ def test_predict_is_mean_plus_horizon_velocity():
     pred = interface.predict(np.array([1.0, 1.0, 1.0]), np.array([2.0, 2.0, 2.0]), h)
     np.testing.assert_allclose(pred.mean, 1.0 + 2.0 * h)
     np.testing.assert_allclose(pred.variance, 0.09 + h * h * 0.04 + 2 * h * 0.5 * 0.06)
+
+
+@pytest.mark.parametrize(
+    ("kind", "thetas"),
+    [
+        ("clayton", (1e-6, 0.3, 2.0, 14.0)),
+        ("gumbel", (1.0, 1.0000001, 2.5, 20.0)),
+        ("frank", (-30.0, -1e-10, 1e-10, 4.0, 38.0)),
+    ],
+)
+def test_copula_cdf_on_a_grid_is_the_cellwise_cdf_bit_for_bit(kind, thetas):
+    from estimators.copulas import Copula, Marginal, _hoeffding_grid
+
+    u, _ = _hoeffding_grid(Marginal("t", 5.0))
+    v = np.linspace(1e-12, 1.0 - 1e-12, 57)
+    copula = Copula(kind)
+    for theta in thetas:
+        uu, vv = np.meshgrid(u, v, indexing="ij")
+        with np.errstate(all="ignore"):
+            grid, cells = copula.cdf_grid(theta, u, v), copula.cdf(theta, uu, vv)
+        assert grid.shape == (u.size, v.size)
+        assert np.array_equal(grid, cells, equal_nan=True), (kind, theta)
