@@ -25,6 +25,26 @@ def cli():
     return run
 
 
+@pytest.fixture
+def cli_here(capsys):
+    """Run `composim` in this process: returns (exit status, stdout, stderr), as `cli`
+    does, without an interpreter's start-up (for checks that need no process of their own)."""
+    import signal
+
+    from sim.cli import main
+
+    def run(*args):
+        handler = signal.getsignal(signal.SIGTERM)
+        try:
+            status = main([str(a) for a in args])
+        finally:
+            signal.signal(signal.SIGTERM, handler)
+        out, err = capsys.readouterr()
+        return status, out, err
+
+    return run
+
+
 @pytest.fixture(scope="session")
 def cli_many():
     """Run many `composim` invocations, a few subprocesses at a time.

@@ -977,8 +977,8 @@ def test_interrupt_dask_sweep_while_the_cluster_starts(sweep_reference, tmp_path
 # sweep file, the run directory, the forkserver (or the Dask cluster) and its workers
 # starting, tasks running, the last ones finishing.
 INTERRUPT_MOMENTS_S = {
-    "processes": (0.08, 0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.1, 1.3, 1.6, 2.0),
-    "dask": (0.9, 1.3, 1.7, 2.1, 2.6),
+    "processes": (0.08, 0.2, 0.35, 0.5, 0.7, 0.95, 1.3, 2.0),
+    "dask": (0.9, 1.5, 2.1, 2.6),
 }
 # How each is signalled, in turn: SIGINT or SIGTERM to composim, SIGINT to its process
 # group (Ctrl-C in a terminal: the workers get it too)

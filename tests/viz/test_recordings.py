@@ -282,10 +282,10 @@ def test_rrd_into_a_missing_directory_creates_it(cli, tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["trial.rrd"]  # no temporary left
 
 
-def test_rrd_to_an_existing_file_needs_force(cli, tmp_path):
+def test_rrd_to_an_existing_file_needs_force(cli_here, tmp_path):
     path = tmp_path / "trial.rrd"
     path.write_bytes(b"precious")
-    status, out, err = cli("trial", "--interface", "oracle", "--rrd", str(path))
+    status, out, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path))
     assert status == 2
     assert err.strip().splitlines() == [
         f"composim: error: recording '{path}' already exists (use --force to replace it)"
@@ -293,13 +293,13 @@ def test_rrd_to_an_existing_file_needs_force(cli, tmp_path):
     assert out == ""
     assert path.read_bytes() == b"precious"
     # --force replaces only a recording: a file of other bytes stays, even with --force
-    status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
+    status, _, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path), "--force")
     assert status == 2 and "not a file composim wrote" in err, err
     assert path.read_bytes() == b"precious"
     path.unlink()
-    status, _, err = cli("trial", "--interface", "independence", "--rrd", str(path))
+    status, _, err = cli_here("trial", "--interface", "independence", "--rrd", str(path))
     assert status == 0, err
-    status, _, err = cli("trial", "--interface", "oracle", "--rrd", str(path), "--force")
+    status, _, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path), "--force")
     assert status == 0, err
     assert "/risk/oracle" in RecordingData(path).entities
 

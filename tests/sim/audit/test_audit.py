@@ -303,15 +303,15 @@ def sha256(path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_cli_example_then_audit_writes_a_run_directory(cli, tmp_path):
+def test_cli_example_then_audit_writes_a_run_directory(cli_here, tmp_path):
     log = tmp_path / "log.csv"
-    status, _, err = cli("audit", "--example", str(log))
+    status, _, err = cli_here("audit", "--example", str(log))
     assert status == 0, err
     assert "composim audit" in err
     before = sha256(log)
     out = tmp_path / "run"
     args = ("audit", str(log), "--sigmas", "sigma_p,sigma_v", "--group-by", "regime")
-    status, stdout, err = cli(
+    status, stdout, err = cli_here(
         *args, "--horizon", "1,3", "--bootstrap", "100", "--format", "json", "--out", str(out)
     )
     assert status == 0, err
@@ -347,10 +347,10 @@ def test_cli_example_then_audit_writes_a_run_directory(cli, tmp_path):
     ):
         assert (out / name).is_file(), name
     assert json.loads((out / "audit.json").read_text())["rows"] == document["rows"]
-    status, table, err = cli(*args, "--bootstrap", "0")
+    status, table, err = cli_here(*args, "--bootstrap", "0")
     assert status == 0, err
     assert "Recommendations" in table and "fitted" not in table.split("\n")[1]
-    status, _, err = cli("audit", "--example", str(log))
+    status, _, err = cli_here("audit", "--example", str(log))
     assert status == 2 and "already exists" in err
 
 
@@ -467,7 +467,7 @@ def test_drop_missing_drops_and_says_so(tmp_path):
     assert sha256(path) == before
 
 
-def test_small_groups_draw_their_figures(cli, tmp_path):
+def test_small_groups_draw_their_figures(cli_here, tmp_path):
     """Groups of 60 rows (coverage 1 at some levels, so an interval ends at or just below its
     point) still draw every figure: the error bars end at the point instead of failing."""
     rng = np.random.default_rng(3)
@@ -477,7 +477,9 @@ def test_small_groups_draw_their_figures(cli, tmp_path):
             lines.append(f"{0.3 * a},{0.2 * (0.5 * a + 0.8 * b)},g{g}")
     log = tmp_path / "small.csv"
     log.write_text("\n".join(lines) + "\n")
-    status, _, err = cli("audit", str(log), "--group-by", "regime", "--out", str(tmp_path / "run"))
+    status, _, err = cli_here(
+        "audit", str(log), "--group-by", "regime", "--out", str(tmp_path / "run")
+    )
     assert status == 0, err
     assert len(list((tmp_path / "run").glob("*.png"))) == 3
 

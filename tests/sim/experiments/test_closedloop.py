@@ -427,7 +427,7 @@ def test_cli_json_is_bit_identical_and_chunk_invariant(cli):
         assert row["swept_collisions"] >= row["collisions"]
 
 
-def test_cli_pymunk_engine_gives_the_same_rows(cli):
+def test_cli_pymunk_engine_gives_the_same_rows(cli_here):
     """--engine pymunk and --engine batch print the same rows."""
     args = (
         "closedloop",
@@ -442,6 +442,6 @@ def test_cli_pymunk_engine_gives_the_same_rows(cli):
         "--format",
         "json",
     )
-    a, b = cli(*args, "--engine", "batch"), cli(*args, "--engine", "pymunk")
+    a, b = cli_here(*args, "--engine", "batch"), cli_here(*args, "--engine", "pymunk")
     assert a[0] == b[0] == 0, b[2]
     assert json.loads(a[1])["rows"] == json.loads(b[1])["rows"]

@@ -59,11 +59,11 @@ def picked_trials(table):
     return [collided[0], collided[-1], stopped, late]
 
 
-def test_cli_trial_equals_its_batch_row(cli, batch_table):
+def test_cli_trial_equals_its_batch_row(cli_here, batch_table):
     """`composim trial --index K --format json` gives row K of the batch's trials.parquet,
     for trials that collided and trials that did not."""
     for k in picked_trials(batch_table):
-        status, out, err = cli(
+        status, out, err = cli_here(
             "trial",
             "--index",
             str(k),

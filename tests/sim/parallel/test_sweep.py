@@ -448,21 +448,19 @@ def test_dask_local_cluster_gives_identical_results(reference, files, tmp_path):
     assert_same_results(out, reference["out"])
 
 
-def test_openloop_and_calibration_sweeps_equal_their_commands(tmp_path):
+def test_openloop_and_calibration_sweeps_equal_their_commands(cli_here, tmp_path):
     path = tmp_path / "ol.toml"
     path.write_text(
         'experiment = "openloop"\n[params]\nsamples = 4000\nlevels = [0.5, 0.95]\n'
         'interface = "oracle"\n[grid]\nrho = [-0.9, 0.3]\n'
     )
-    proc = composim("sweep", path, "--out", tmp_path / "ol", "--format=json")
-    assert proc.returncode == 0, proc.stderr
-    cli = composim(
+    status, swept, err = cli_here("sweep", path, "--out", tmp_path / "ol", "--format=json")
+    assert status == 0, err
+    status, direct, err = cli_here(
         *("openloop", "--samples=4000", "--levels=0.5,0.95", "--interface=oracle"),
         *("--rho=-0.9,0.3", "--format=json"),
     )
-    for row, expected in zip(
-        json.loads(proc.stdout)["rows"], json.loads(cli.stdout)["rows"], strict=True
-    ):
+    for row, expected in zip(json.loads(swept)["rows"], json.loads(direct)["rows"], strict=True):
         assert {k: row[k] for k in expected} == expected
     assert "coverage_0.95" in (tmp_path / "ol" / "results.csv").read_text().splitlines()[0]
 
@@ -471,14 +469,14 @@ def test_openloop_and_calibration_sweeps_equal_their_commands(tmp_path):
         'experiment = "calibration"\n[params]\nreps = 20\ntest_samples = 500\nrho = 0.9\n'
         "[grid]\nn_cal = [25, 100]\n"
     )
-    proc = composim("sweep", path, "--out", tmp_path / "cal", "--format=json")
-    assert proc.returncode == 0, proc.stderr
-    for row, n_cal in zip(json.loads(proc.stdout)["rows"], (25, 100), strict=True):
-        cli = composim(
+    status, swept, err = cli_here("sweep", path, "--out", tmp_path / "cal", "--format=json")
+    assert status == 0, err
+    for row, n_cal in zip(json.loads(swept)["rows"], (25, 100), strict=True):
+        status, direct, err = cli_here(
             *("calibration", "--reps=20", "--test-samples=500", "--rho=0.9"),
             *(f"--n-cal={n_cal}", "--format=json"),
         )
-        (expected,) = json.loads(cli.stdout)["rows"]
+        (expected,) = json.loads(direct)["rows"]
         assert {k: row[k] for k in expected} == expected
 
 
