@@ -34,17 +34,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PRECIOUS = b"precious work\n"
 
 
-def run_main(capsys, *args):
-    """`sim.cli.main` in this process: (exit status, stdout, stderr)."""
-    handler = signal.getsignal(signal.SIGTERM)
-    try:
-        status = main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    out, err = capsys.readouterr()
-    return status, out, err
-
-
 def assert_one_error_line(status, err, *parts):
     assert status == 2, err
     assert err.startswith("composim: error: ") and err.count("\n") == 1, err
@@ -169,18 +158,20 @@ COMMANDS = {
 
 
 @pytest.mark.parametrize("case", list(FOREIGN))
-def test_force_never_replaces_a_directory_composim_did_not_write(case, tmp_path, capsys):
+def test_force_never_replaces_a_directory_composim_did_not_write(case, tmp_path, capsys, cli_here):
     """Refused in one line, and every entry (and what links point to) stays as it was."""
     target = FOREIGN[case](tmp_path)
     before = snapshot(tmp_path)
     capsys.readouterr()
-    status, _, err = run_main(capsys, *COMMANDS["openloop"], "--out", target, "--force")
+    status, _, err = cli_here(*COMMANDS["openloop"], "--out", target, "--force")
     assert_one_error_line(status, err, "--out", "even with --force")
     assert snapshot(tmp_path) == before
 
 
 @pytest.mark.parametrize("command", [*COMMANDS, "sweep", "audit"])
-def test_force_refuses_someone_elses_directory_in_every_command(command, tmp_path, capsys):
+def test_force_refuses_someone_elses_directory_in_every_command(
+    command, tmp_path, capsys, cli_here
+):
     target = _webapp(tmp_path)
     if command == "sweep":
         (tmp_path / "s.toml").write_text('experiment = "openloop"\n[params]\nsamples = 50\n')
@@ -192,18 +183,20 @@ def test_force_refuses_someone_elses_directory_in_every_command(command, tmp_pat
         argv = COMMANDS[command]
     before = snapshot(tmp_path)
     capsys.readouterr()
-    status, _, err = run_main(capsys, *argv, "--out", target, "--force")
+    status, _, err = cli_here(*argv, "--out", target, "--force")
     assert_one_error_line(status, err, "not a composim run")
     assert snapshot(tmp_path) == before
 
 
-def test_force_never_replaces_the_working_directory_or_a_parent(tmp_path, capsys, monkeypatch):
+def test_force_never_replaces_the_working_directory_or_a_parent(
+    tmp_path, capsys, monkeypatch, cli_here
+):
     """The issue's reproduction: `--out . --force` in a folder with a manifest.json; and a
     real composim run that the working directory lies inside."""
     p = _empty_manifest(tmp_path)
     monkeypatch.chdir(p)
     before = snapshot(tmp_path)
-    status, _, err = run_main(capsys, *COMMANDS["openloop"], "--out", ".", "--force")
+    status, _, err = cli_here(*COMMANDS["openloop"], "--out", ".", "--force")
     assert_one_error_line(status, err, "working directory")
     run = composim_run(tmp_path, "run")
     (run / "recordings").mkdir()
@@ -211,7 +204,7 @@ def test_force_never_replaces_the_working_directory_or_a_parent(tmp_path, capsys
     before = snapshot(tmp_path)
     capsys.readouterr()
     for out in ("..", str(run), "../../run"):
-        status, _, err = run_main(capsys, *COMMANDS["openloop"], "--out", out, "--force")
+        status, _, err = cli_here(*COMMANDS["openloop"], "--out", out, "--force")
         assert_one_error_line(status, err, "working directory or one of its parents")
     assert snapshot(tmp_path) == before
 
@@ -264,11 +257,11 @@ OURS = {
 
 
 @pytest.mark.parametrize("case", list(OURS))
-def test_force_replaces_a_run_directory_composim_wrote(case, tmp_path, capsys):
+def test_force_replaces_a_run_directory_composim_wrote(case, tmp_path, capsys, cli_here):
     out = OURS[case](tmp_path)
     (tmp_path / "beside.txt").write_bytes(PRECIOUS)
     capsys.readouterr()
-    status, _, err = run_main(capsys, "calibration", "--reps=2", "--out", out, "--force")
+    status, _, err = cli_here("calibration", "--reps=2", "--out", out, "--force")
     assert status == 0, err
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["command"] == "calibration"
@@ -362,13 +355,13 @@ WRITERS = {
 
 @pytest.mark.parametrize("writer", list(WRITERS))
 @pytest.mark.parametrize("target", list(TARGETS))
-def test_force_never_replaces_a_device_fifo_or_link(target, writer, tmp_path, capsys):
+def test_force_never_replaces_a_device_fifo_or_link(target, writer, tmp_path, capsys, cli_here):
     """Made here, in a temporary directory: each stays what it was, and so does what a
     link points to; the command refuses in one line before any work."""
     path = TARGETS[target](tmp_path)
     before = snapshot(tmp_path)
     capsys.readouterr()
-    status, out, err = run_main(capsys, *WRITERS[writer], path, "--force")
+    status, out, err = cli_here(*WRITERS[writer], path, "--force")
     assert_one_error_line(status, err)
     assert out == ""
     assert snapshot(tmp_path) == before
@@ -400,13 +393,13 @@ def test_no_file_inside_a_run_directory_is_written_over_a_special_file(make, tmp
     assert not list(tmp_path.rglob("*.part"))
 
 
-def test_force_replaces_a_file_composim_wrote_or_an_empty_one(tmp_path, capsys):
+def test_force_replaces_a_file_composim_wrote_or_an_empty_one(tmp_path, cli_here):
     rrd, log = tmp_path / "t.rrd", tmp_path / "log.csv"
     rrd.touch()
     log.touch()
     for _ in range(2):  # an empty file, then composim's own
-        assert run_main(capsys, "trial", "--interface=oracle", "--rrd", rrd, "--force")[0] == 0
-        assert run_main(capsys, "audit", "--example", log, "--force")[0] == 0
+        assert cli_here("trial", "--interface=oracle", "--rrd", rrd, "--force")[0] == 0
+        assert cli_here("audit", "--example", log, "--force")[0] == 0
     assert rrd.read_bytes().startswith(b"RRF2")
     assert log.read_text().startswith("t_s,regime,")
 
@@ -446,7 +439,7 @@ def _wait_for(condition, proc, timeout=120.0):
         time.sleep(0.02)
 
 
-def test_one_writer_per_run_directory(tmp_path, capsys):
+def test_one_writer_per_run_directory(tmp_path, cli_here):
     """The issue's reproduction: `closedloop --out mix &`, then `openloop --out mix --force`
     (or any other command) is refused naming the writer's pid, and the writer's directory
     is untouched; killed, the writer leaves a stale lock that the next writer takes over."""
@@ -459,36 +452,36 @@ def test_one_writer_per_run_directory(tmp_path, capsys):
             ["openloop", "--samples=50", "--out", out, "--force"],
             ["calibration", "--reps=2", "--out", out, "--force"],
         ):
-            status, _, err = run_main(capsys, *argv)
+            status, _, err = cli_here(*argv)
             assert_one_error_line(status, err, f"pid {proc.pid}", "one writer")
         assert snapshot(out) == before
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     # killed: the lock file stays, stale; the next writer takes the directory over
     assert _lock_pid(out) == proc.pid
-    status, _, err = run_main(capsys, "openloop", "--samples=50", "--out", out, "--force")
+    status, _, err = cli_here("openloop", "--samples=50", "--out", out, "--force")
     assert status == 0, err
     assert json.loads((out / "manifest.json").read_text())["command"] == "openloop"
     assert not (out / LOCK).exists()
 
 
-def test_sweep_resume_and_force_are_refused_while_another_writes(tmp_path, capsys):
+def test_sweep_resume_and_force_are_refused_while_another_writes(tmp_path, cli_here):
     sweep = tmp_path / "s.toml"
     sweep.write_text('experiment = "closedloop"\n[params]\ntrials = 40\n[grid]\nrho = [0.0]\n')
     out = tmp_path / "run"
-    assert run_main(capsys, "sweep", sweep, "--out", out, "--chunk-trials=16")[0] == 0
+    assert cli_here("sweep", sweep, "--out", out, "--chunk-trials=16")[0] == 0
     held = RunLock(out)  # another writer of this directory (here, this process)
     try:
         for extra in (["--resume"], ["--force"]):
-            status, _, err = run_main(capsys, "sweep", sweep, "--out", out, *extra)
+            status, _, err = cli_here("sweep", sweep, "--out", out, *extra)
             assert_one_error_line(status, err, f"pid {os.getpid()}")
     finally:
         held.release()
-    assert run_main(capsys, "sweep", sweep, "--out", out, "--resume")[0] == 0
-    assert run_main(capsys, "sweep", sweep, "--out", out, "--force")[0] == 0
+    assert cli_here("sweep", sweep, "--out", out, "--resume")[0] == 0
+    assert cli_here("sweep", sweep, "--out", out, "--force")[0] == 0
 
 
-def test_a_run_that_fails_in_this_process_gives_its_lock_up(tmp_path, capsys, monkeypatch):
+def test_a_run_that_fails_in_this_process_gives_its_lock_up(tmp_path, cli_here, monkeypatch):
     from sim.experiments import calibration
 
     def interrupted(*args, **kwargs):
@@ -496,14 +489,14 @@ def test_a_run_that_fails_in_this_process_gives_its_lock_up(tmp_path, capsys, mo
 
     out = tmp_path / "run"
     monkeypatch.setattr(calibration, "run_calibration_study", interrupted)
-    assert run_main(capsys, "calibration", "--reps=2", "--out", out)[0] == 130
+    assert cli_here("calibration", "--reps=2", "--out", out)[0] == 130
     monkeypatch.undo()
-    status, _, err = run_main(capsys, "calibration", "--reps=2", "--out", out, "--force")
+    status, _, err = cli_here("calibration", "--reps=2", "--out", out, "--force")
     assert status == 0, err
 
 
 @pytest.mark.signals
-def test_killed_writer_leaves_no_lock_in_its_forked_workers(tmp_path, capsys):
+def test_killed_writer_leaves_no_lock_in_its_forked_workers(tmp_path, cli_here):
     """`paper` forks worker processes while it holds the lock; killed, its workers (still
     alive for a moment) do not keep the directory locked."""
     out = tmp_path / "paper"
@@ -512,7 +505,7 @@ def test_killed_writer_leaves_no_lock_in_its_forked_workers(tmp_path, capsys):
         time.sleep(1.5)  # the pool's workers have started
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        status, _, err = run_main(capsys, "openloop", "--samples=50", "--out", out, "--force")
+        status, _, err = cli_here("openloop", "--samples=50", "--out", out, "--force")
         assert status == 0, err
 
 
@@ -547,59 +540,82 @@ def assert_full_disk_line(status, err, path_part):
     assert path_part in mine[0] and "Traceback" not in err, err
 
 
-def test_full_disk_during_paper_is_one_line_and_force_replaces_it(small_disk, capsys):
+def test_full_disk_during_paper_is_one_line_and_force_replaces_it(small_disk, cli_here):
     out = small_disk / "paper"
-    status, _, err = run_main(capsys, "paper", "--quick", "--quiet", "--out", out)
+    status, _, err = cli_here("paper", "--quick", "--quiet", "--out", out)
     assert_full_disk_line(status, err, str(out))
     assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
     assert not list(out.rglob("*.part"))
     _grow(small_disk)
-    status, _, err = run_main(capsys, "calibration", "--reps=2", "--out", out, "--force")
+    status, _, err = cli_here("calibration", "--reps=2", "--out", out, "--force")
     assert status == 0, err
 
 
-def test_full_disk_during_sweep_is_one_line_and_resumes(small_disk, tmp_path, capsys):
+def test_full_disk_during_sweep_is_one_line_and_resumes(small_disk, tmp_path, cli_here):
     sweep = tmp_path / "s.toml"
     # two tasks whose trial parts are about 0.9 MB each: the second does not fit
     sweep.write_text(
         'experiment = "closedloop"\n[params]\ntrials = 30000\n[grid]\nrho = [-0.9, 0.9]\n'
     )
     reference = tmp_path / "reference"
-    assert run_main(capsys, "sweep", sweep, "--out", reference)[0] == 0
+    assert cli_here("sweep", sweep, "--out", reference)[0] == 0
     out = small_disk / "sweep"
-    status, _, err = run_main(capsys, "sweep", sweep, "--out", out)
+    status, _, err = cli_here("sweep", sweep, "--out", out)
     assert_full_disk_line(status, err, str(out))
     assert not list(out.rglob("*.part"))
     _grow(small_disk)
-    status, _, err = run_main(capsys, "sweep", sweep, "--out", out, "--resume")
+    status, _, err = cli_here("sweep", sweep, "--out", out, "--resume")
     assert status == 0, err
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
 
 
-def test_full_disk_during_a_recording_is_one_line(small_disk, tmp_path, capsys):
+def test_full_disk_during_a_recording_is_one_line(small_disk, tmp_path, cli_here):
     """The recording is refused, with no file left; the next one, elsewhere, is written
     (the SDK reports the failed one's sink again at every later write)."""
     path = small_disk / "trial.rrd"
     big = small_disk / "filler"
     big.write_bytes(b"\0" * (1024 * 1024 - 64 * 1024))  # leave 64 kB
-    status, _, err = run_main(capsys, "trial", "--index=40", "--rrd", path)
+    status, _, err = cli_here("trial", "--index=40", "--rrd", path)
     assert_full_disk_line(status, err, str(path))
     assert not path.exists() and not list(small_disk.glob("*.part"))
-    status, _, err = run_main(capsys, "trial", "--index=40", "--rrd", tmp_path / "next.rrd")
+    status, _, err = cli_here("trial", "--index=40", "--rrd", tmp_path / "next.rrd")
     assert status == 0, err
 
 
 def test_full_disk_in_an_atomic_write_is_one_line_anywhere(tmp_path, monkeypatch):
     """Without root: the temporary file of the write is /dev/full, which takes nothing."""
-    import tempfile
+    from sim.io import rundir
 
-    def full(*args, dir=None, **kwargs):
-        return os.open("/dev/full", os.O_WRONLY), str(Path(dir) / ".x.part")
-
-    monkeypatch.setattr(tempfile, "mkstemp", full)
+    monkeypatch.setattr(rundir, "create_temporary", lambda tmp: os.open("/dev/full", os.O_WRONLY))
     target = tmp_path / "results.json"
     target.write_bytes(PRECIOUS)
     with pytest.raises(UsageError, match="No space left on device") as caught:
         atomic_write_bytes(target, b"new results")
     assert str(target) in str(caught.value)
     assert target.read_bytes() == PRECIOUS
+
+
+@pytest.mark.parametrize("writer", ["bytes", "parquet"])
+def test_a_signal_just_after_the_temporary_file_is_made_leaves_nothing(
+    writer, tmp_path, monkeypatch
+):
+    """The temporary name is chosen before the file exists: an interrupt that lands between
+    the file's creation and the write's first line (a signal, under load) still finds it."""
+    import pyarrow as pa
+
+    from sim.io import rundir
+
+    made = rundir.create_temporary
+
+    def then_interrupted(tmp):
+        os.close(made(tmp))
+        raise KeyboardInterrupt  # as the signal handler raises it, mid-creation
+
+    run = rundir.RunDirectory(tmp_path / "run", command="test", config={})
+    monkeypatch.setattr(rundir, "create_temporary", then_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        if writer == "bytes":
+            run.write_text("config.toml", "x = 1\n")
+        else:
+            run.write_parquet("trials.parquet", pa.table({"a": [1]}))
+    assert not list((tmp_path / "run").glob("*.part"))

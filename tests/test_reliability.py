@@ -55,17 +55,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sim", "estimators", "planners", "viz")
 
 
-def run_main(capsys, *args):
-    """`sim.cli.main` in this process: (exit status, stdout, stderr)."""
-    handler = signal.getsignal(signal.SIGTERM)
-    try:
-        status = main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    out, err = capsys.readouterr()
-    return status, out, err
-
-
 def assert_one_error_line(status, out, err):
     """Exit 2, exactly one stderr line `composim: error: ...`, no traceback, no stdout."""
     assert status == 2, err
@@ -538,12 +527,12 @@ BAD_INPUT = {
 
 
 @pytest.mark.parametrize("case", list(BAD_INPUT))
-def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, capsys):
+def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, cli_here):
     """Exit 2, one line naming the option or key and its range, nothing written."""
     make, expected = BAD_INPUT[case]
     argv, targets = make(tmp_path)
     before = {p for p in tmp_path.rglob("*")}
-    status, out, err = run_main(capsys, *argv)
+    status, out, err = cli_here(*argv)
     assert_one_error_line(status, out, err)
     for text in expected:
         assert text in err, err
@@ -575,7 +564,7 @@ def test_bad_input_in_a_real_process(cli_many, tmp_path):
     assert not any(Path(t).exists() for t in targets)
 
 
-def test_out_of_memory_is_one_line(capsys, monkeypatch):
+def test_out_of_memory_is_one_line(cli_here, monkeypatch):
     """A size the machine cannot hold ends with one line, not a traceback."""
     import sim.experiments.openloop
 
@@ -583,7 +572,7 @@ def test_out_of_memory_is_one_line(capsys, monkeypatch):
         raise MemoryError
 
     monkeypatch.setattr(sim.experiments.openloop, "run_openloop", no_memory)
-    status, out, err = run_main(capsys, "openloop", "--samples=100")
+    status, out, err = cli_here("openloop", "--samples=100")
     assert_one_error_line(status, out, err)
     assert "out of memory" in err
 
@@ -644,11 +633,11 @@ OVERWRITE = {
 
 
 @pytest.mark.parametrize("case", list(OVERWRITE))
-def test_existing_outputs_are_never_replaced_without_force(case, tmp_path, capsys):
+def test_existing_outputs_are_never_replaced_without_force(case, tmp_path, cli_here):
     """An existing run directory, recording or log stays byte for byte as it was."""
     argv, target = OVERWRITE[case](tmp_path)
     before = tree_digest(target)
-    status, out, err = run_main(capsys, *argv, target)
+    status, out, err = cli_here(*argv, target)
     assert_one_error_line(status, out, err)
     assert "--force" in err or "--resume" in err, err
     assert tree_digest(target) == before
@@ -873,7 +862,7 @@ def sweep_reference(tmp_path_factory) -> dict:
     ids=["serial-INT", "processes-TERM"],
 )
 @pytest.mark.signals
-def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path, capsys):
+def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path, cli_here):
     """An interrupted sweep is incomplete, keeps its finished tasks and resumes to the same
     results as a run that was never interrupted."""
     out = tmp_path / "sweep"
@@ -885,7 +874,7 @@ def test_interrupt_sweep_then_resume(executor, signum, sweep_reference, tmp_path
         assert_interrupted(run, out, signum, status, seconds, err)
     done = _tasks_done(out)
     assert 4 <= done < 96
-    status, _, err = run_main(capsys, *args, "--resume")
+    status, _, err = cli_here(*args, "--resume")
     assert status == 0, err
     assert f"{96 - done} of 96 tasks run" in err
     assert _status(out) == "complete"
@@ -1263,10 +1252,9 @@ def test_degenerate_calibration_study_covers_exactly():
         assert row["fraction_within_tolerance"] == 0.0  # 100% is 5 points off 95%
 
 
-def test_cli_edge_values_have_no_undocumented_null(capsys):
+def test_cli_edge_values_have_no_undocumented_null(cli_here):
     """Through the command line: the smallest sample, |rho| = 1, h = 0 and negative h."""
-    status, out, err = run_main(
-        capsys,
+    status, out, err = cli_here(
         "openloop",
         "--samples=2",
         "--n-cal=3",
@@ -1444,7 +1432,7 @@ def test_no_command_connects_beyond_loopback(tmp_path):
     assert not outside, outside
 
 
-def test_no_outbound_connection_with_the_network_blocked(tmp_path, capsys, monkeypatch):
+def test_no_outbound_connection_with_the_network_blocked(tmp_path, cli_here, monkeypatch):
     """In-process, with every Python socket connect to a non-loopback address refused: the
     commands succeed, so none of them needs the network."""
     attempts = []
@@ -1470,7 +1458,7 @@ def test_no_outbound_connection_with_the_network_blocked(tmp_path, capsys, monke
         ["audit", "--example", log_csv],
         ["audit", log_csv, "--bootstrap=20", "--out", tmp_path / "a"],
     ):
-        status, _, err = run_main(capsys, *argv)
+        status, _, err = cli_here(*argv)
         assert status == 0, err
     assert attempts == []
 
@@ -1544,7 +1532,7 @@ def test_no_code_executes_data():
 CODE = "__import__('os').system('touch {marker}')"
 
 
-def test_code_in_a_sweep_file_is_data(tmp_path, capsys):
+def test_code_in_a_sweep_file_is_data(tmp_path, cli_here):
     """Python in a sweep file's strings is a name to check, never code to run."""
     marker = tmp_path / "pwned"
     text = (
@@ -1553,14 +1541,14 @@ def test_code_in_a_sweep_file_is_data(tmp_path, capsys):
     )
     path = tmp_path / "s.toml"
     path.write_text(text)
-    status, out, err = run_main(capsys, "sweep", path, "--out", tmp_path / "o")
+    status, out, err = cli_here("sweep", path, "--out", tmp_path / "o")
     assert_one_error_line(status, out, err)
     assert "params.interface" in err and "unknown interface" in err
     assert not marker.exists()
 
 
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])
-def test_code_in_a_log_is_data(fmt, tmp_path, capsys):
+def test_code_in_a_log_is_data(fmt, tmp_path, capsys, cli_here):
     """Python in a log's cells and column names is text: a group label, a refused number."""
     marker = tmp_path / "pwned"
     code = CODE.format(marker=marker)
@@ -1580,13 +1568,11 @@ def test_code_in_a_log_is_data(fmt, tmp_path, capsys):
         pacsv.write_csv(table, path)
     else:
         pq.write_table(table, path)
-    status, out, err = run_main(
-        capsys, "audit", path, "--group-by", code, "--bootstrap=0", "--format=json"
-    )
+    status, out, err = cli_here("audit", path, "--group-by", code, "--bootstrap=0", "--format=json")
     assert status == 0, err
     labels = {row["group"] for row in json.loads(out)["rows"]}
     assert code in labels
-    status, out, err = run_main(capsys, "audit", path, "--errors", f"e_p,{code}")
+    status, out, err = cli_here("audit", path, "--errors", f"e_p,{code}")
     assert_one_error_line(status, out, err)
     assert "not numeric" in err
     assert not marker.exists()
@@ -1762,7 +1748,7 @@ RECOMPUTED = {c for c in TAMPERED if c.startswith(("task ", "trial part"))}
 
 
 @pytest.mark.parametrize("case", list(TAMPERED))
-def test_resume_of_a_tampered_sweep_run_is_refused_or_safe(case, tmp_path, capsys):
+def test_resume_of_a_tampered_sweep_run_is_refused_or_safe(case, tmp_path, cli_here):
     """--resume reads a run directory written by anyone: a corrupt or hostile manifest or
     task record is refused in one line or computed again, nothing outside the run is read
     through a link, written or deleted, and a task computed again gives the true results."""
@@ -1770,7 +1756,7 @@ def test_resume_of_a_tampered_sweep_run_is_refused_or_safe(case, tmp_path, capsy
     path.write_text(TAMPER_SWEEP)
     out = tmp_path / "run"
     args = ["sweep", path, "--out", out, "--chunk-trials", "16"]
-    status, _, err = run_main(capsys, *args)
+    status, _, err = cli_here(*args)
     assert status == 0, err
     truth = (out / "results.csv").read_bytes()
     TAMPERED[case](out)
@@ -1780,7 +1766,7 @@ def test_resume_of_a_tampered_sweep_run_is_refused_or_safe(case, tmp_path, capsy
         for p in tmp_path.rglob("*")
         if out not in p.parents and p != out and not p.is_fifo()
     }
-    status, _, err = run_main(capsys, "sweep", path, "--out", out, "--resume")
+    status, _, err = cli_here("sweep", path, "--out", out, "--resume")
     outside_after = {
         p: p.read_bytes() if p.is_file() else None
         for p in tmp_path.rglob("*")

@@ -46,7 +46,7 @@ MANIFEST = "manifest.json"
 CONFIG = "config.toml"  # every run directory's resolved config, written with its manifest
 MANIFEST_MAX_BYTES = 256 * 2**20  # a sweep of 10^5 tasks lists ~10 MB
 STATUSES = ("incomplete", "complete")
-_PART = re.compile(r"\..+\.part")  # mkstemp name of an atomic write: .NAME.XXXXXXXX.part
+_PART = re.compile(r"\..+\.part")  # temporary file of an atomic write: .NAME.XXXXXXXX.part
 # Folders a command fills without listing each file in the manifest (it lists only what a
 # complete run keeps): the sweep's task records and trial parts.
 UNLISTED = {

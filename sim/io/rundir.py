@@ -17,8 +17,8 @@ import errno
 import hashlib
 import json
 import os
+import secrets
 import sys
-import tempfile
 from pathlib import Path
 
 from sim.errors import UsageError
@@ -65,6 +65,19 @@ def _file_mode() -> int:
     return 0o666 & ~umask
 
 
+def temporary_name(path: Path) -> Path:
+    """A new name for the temporary file of a write to `path`: `.NAME.XXXXXXXX.part` beside
+    it. Named before the file exists, so that whatever interrupts the write (a signal at
+    any moment, even within the creation) finds the name to remove."""
+    return path.parent / f".{path.name}.{secrets.token_hex(4)}.part"
+
+
+def create_temporary(tmp: Path) -> int:
+    """Create `tmp` (absent until now) for writing, readable by its owner only; its fd."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    return os.open(tmp, flags, 0o600)
+
+
 def atomic_write_bytes(path: Path, data: bytes, *, sync: bool = True) -> None:
     """Write `data` to `path` through a temporary file in the same directory and a rename.
 
@@ -81,21 +94,27 @@ def atomic_write_bytes(path: Path, data: bytes, *, sync: bool = True) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         check_regular_target(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     except OSError as exc:
         raise output_error(path, exc) or exc from None
+    tmp = temporary_name(path)
     try:
+        try:
+            fd = create_temporary(tmp)
+        except OSError as exc:
+            tmp = None  # not created (O_EXCL): nothing of ours to remove
+            raise output_error(path, exc) or exc from None
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             if sync:
                 os.fsync(f.fileno())
-        os.chmod(tmp, _file_mode())  # mkstemp creates 0600; results are for everyone to read
+        os.chmod(tmp, _file_mode())  # created 0600; results are for everyone to read
         check_regular_target(path)  # again: a link or FIFO made meanwhile is not replaced
         os.replace(tmp, path)
     except BaseException as exc:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
         failure = output_error(path, exc)
         if failure is not None:
             raise failure from None
@@ -314,19 +333,21 @@ class RunDirectory:
         import pyarrow.parquet as pq
 
         p = self.file(name)
+        tmp = temporary_name(p)
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent)
-        except OSError as exc:
-            raise output_error(p, exc) or exc from None
-        os.close(fd)
-        try:
-            pq.write_table(table, tmp)
+            try:
+                os.close(create_temporary(tmp))
+            except OSError as exc:
+                tmp = None  # not created (O_EXCL): nothing of ours to remove
+                raise output_error(p, exc) or exc from None
+            pq.write_table(table, str(tmp))
             os.chmod(tmp, _file_mode())
             check_regular_target(p)
             os.replace(tmp, p)
         except BaseException as exc:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
+            if tmp is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
             failure = output_error(p, exc)
             if failure is not None:
                 raise failure from None

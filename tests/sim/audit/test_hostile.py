@@ -11,7 +11,6 @@ import hashlib
 import json
 import os
 import re
-import signal
 import socket
 import stat
 import subprocess
@@ -29,17 +28,6 @@ from sim import audit
 from sim.cli import main
 
 N = 200
-
-
-def run_main(capsys, *args):
-    """`sim.cli.main` in this process: (exit status, stdout, stderr)."""
-    handler = signal.getsignal(signal.SIGTERM)
-    try:
-        status = main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    out, err = capsys.readouterr()
-    return status, out, err
 
 
 def assert_one_line(status, out, err, *needles):
@@ -75,8 +63,8 @@ def write(table: pa.Table, path: Path) -> Path:
     return path
 
 
-def audit_json(capsys, path, *options):
-    status, out, err = run_main(capsys, "audit", path, "--format=json", *options)
+def audit_json(cli_here, path, *options):
+    status, out, err = cli_here("audit", path, "--format=json", *options)
     assert status == 0, err
     return json.loads(out)
 
@@ -86,28 +74,28 @@ def audit_json(capsys, path, *options):
 
 @pytest.mark.parametrize("scale", [1e300, 1e154, 1e35])
 @pytest.mark.parametrize("sigmas", [None, "sigma_p,sigma_v"])
-def test_huge_errors_are_refused_naming_the_column_and_range(scale, sigmas, tmp_path, capsys):
+def test_huge_errors_are_refused_naming_the_column_and_range(scale, sigmas, tmp_path, cli_here):
     """Errors beyond 1e30 are refused (they once gave rho = nan and 100% coverage)."""
     path = write(errors_table(scale=scale, sigma_scale=1.0), tmp_path / "big.csv")
     extra = ["--sigmas", sigmas] if sigmas else []
-    status, out, err = run_main(capsys, "audit", path, "--bootstrap=20", *extra)
+    status, out, err = cli_here("audit", path, "--bootstrap=20", *extra)
     assert_one_line(status, out, err, "column 'e_p'", "1e-30", "1e+30")
 
 
 @pytest.mark.parametrize("scale", [1e-300, 1e-160, 1e-35])
 @pytest.mark.parametrize("sigmas", [None, "sigma_p,sigma_v"])
-def test_tiny_errors_are_refused_naming_the_column_and_range(scale, sigmas, tmp_path, capsys):
+def test_tiny_errors_are_refused_naming_the_column_and_range(scale, sigmas, tmp_path, cli_here):
     """Errors below 1e-30 are refused (they once raised ZeroDivisionError)."""
     path = write(errors_table(scale=scale, sigma_scale=1.0), tmp_path / "tiny.csv")
     extra = ["--sigmas", sigmas] if sigmas else []
-    status, out, err = run_main(capsys, "audit", path, "--bootstrap=20", *extra)
+    status, out, err = cli_here("audit", path, "--bootstrap=20", *extra)
     assert_one_line(status, out, err, "'e_p'", "1e-30", "1e+30")
 
 
 @pytest.mark.parametrize("sigma", [1e-300, 1e300])
-def test_extreme_sigma_columns_are_refused(sigma, tmp_path, capsys):
+def test_extreme_sigma_columns_are_refused(sigma, tmp_path, cli_here):
     path = write(errors_table(sigma_scale=sigma), tmp_path / "s.csv")
-    status, out, err = run_main(capsys, "audit", path, "--sigmas", "sigma_p,sigma_v")
+    status, out, err = cli_here("audit", path, "--sigmas", "sigma_p,sigma_v")
     assert_one_line(status, out, err, "--sigmas", "column 'sigma_p'", "1e-30", "1e+30")
 
 
@@ -122,25 +110,25 @@ def test_extreme_sigma_columns_are_refused(sigma, tmp_path, capsys):
         ["--horizon", "3,1e31"],
     ],
 )
-def test_extreme_declared_sigmas_weights_and_horizons_are_refused(option, tmp_path, capsys):
+def test_extreme_declared_sigmas_weights_and_horizons_are_refused(option, tmp_path, cli_here):
     path = write(errors_table(), tmp_path / "l.csv")
-    status, out, err = run_main(capsys, "audit", path, *option)
+    status, out, err = cli_here("audit", path, *option)
     assert_one_line(status, out, err, option[0], "1e-30", "1e+30")
 
 
-def test_sentinel_rows_beyond_the_range_are_invalid_values(tmp_path, capsys):
+def test_sentinel_rows_beyond_the_range_are_invalid_values(tmp_path, cli_here):
     """A few rows holding a sentinel (3.4e38, FLT_MAX) are counted, and dropped on request."""
     table = errors_table()
     e_p = table.column("e_p").to_numpy().copy()
     e_p[[3, 50, 77]] = 3.4e38
     path = write(table.set_column(0, "e_p", pa.array(e_p)), tmp_path / "sentinel.csv")
-    status, out, err = run_main(capsys, "audit", path, "--bootstrap=20")
+    status, out, err = cli_here("audit", path, "--bootstrap=20")
     assert_one_line(status, out, err, "3 of 200 rows", "e_p: 3 beyond 1e+30", "--drop-missing")
-    document = audit_json(capsys, path, "--bootstrap=20", "--drop-missing")
+    document = audit_json(cli_here, path, "--bootstrap=20", "--drop-missing")
     assert document["rows"][0]["n"] == 197
 
 
-def test_a_group_of_tiny_errors_is_not_audited_and_says_why(tmp_path, capsys):
+def test_a_group_of_tiny_errors_is_not_audited_and_says_why(tmp_path, cli_here):
     """The pooled log is in range, one group is not: that group is skipped with a warning."""
     table = errors_table(g=np.array(["ok", "tiny"] * (N // 2)))
     tiny = np.arange(N) % 2 == 1
@@ -149,7 +137,7 @@ def test_a_group_of_tiny_errors_is_not_audited_and_says_why(tmp_path, capsys):
         e[c][tiny] *= 1e-300
     table = table.set_column(0, "e_p", pa.array(e["e_p"])).set_column(1, "e_v", pa.array(e["e_v"]))
     path = write(table, tmp_path / "g.csv")
-    document = audit_json(capsys, path, "--group-by", "g", "--bootstrap=20")
+    document = audit_json(cli_here, path, "--group-by", "g", "--bootstrap=20")
     assert [r["group"] for r in document["rows"]] == [None, "ok"]
     assert any("g = tiny" in w and "1e-30" in w for w in document["warnings"])
 
@@ -158,14 +146,14 @@ FIELDS = ("rho", "rho_ci", "p_value_independence", "variance_ratio", "coverage",
 
 
 @pytest.mark.parametrize("sigmas", [None, "sigma_p,sigma_v"])
-def test_audits_inside_the_range_are_scale_invariant(sigmas, tmp_path, capsys):
+def test_audits_inside_the_range_are_scale_invariant(sigmas, tmp_path, cli_here):
     """The same log in units 1e-25 or 1e25 times larger gives the same dependence and
     coverage (to rounding), and sigmas and biases in its own units."""
     extra = ["--bootstrap=50", *(["--sigmas", sigmas] if sigmas else [])]
     rows = {}
     for scale in (1e-25, 1.0, 1e25):
         path = write(errors_table(scale=scale), tmp_path / f"s{scale:g}.csv")
-        rows[scale] = audit_json(capsys, path, *extra)["rows"][0]
+        rows[scale] = audit_json(cli_here, path, *extra)["rows"][0]
     for scale in (1e-25, 1e25):
         for key in FIELDS:
             assert_close(rows[scale][key], rows[1.0][key], key)
@@ -197,14 +185,14 @@ def _parquet(tmp_path, name, **columns) -> Path:
     return path
 
 
-def test_parquet_int64_beyond_2_53_is_read_as_doubles(tmp_path, capsys):
+def test_parquet_int64_beyond_2_53_is_read_as_doubles(tmp_path, cli_here):
     rng = np.random.default_rng(3)
     big = (2**60 + rng.integers(-(2**58), 2**58, N)).astype(np.int64)
     path = _parquet(tmp_path, "i.parquet", e_p=pa.array(big), e_v=pa.array(rng.normal(size=N)))
     cfg = audit.audit_config(file=str(path), bootstrap="0")
     log = audit.load_log(cfg)
     assert np.array_equal(log.errors[:, 0], big.astype(float))
-    status, _, err = run_main(capsys, "audit", path, "--bootstrap=0")
+    status, _, err = cli_here("audit", path, "--bootstrap=0")
     assert status == 0, err
 
 
@@ -256,16 +244,16 @@ def _group_column_log(tmp_path, g) -> Path:
     )
 
 
-def test_binary_group_labels_with_invalid_utf8_are_one_line(tmp_path, capsys):
+def test_binary_group_labels_with_invalid_utf8_are_one_line(tmp_path, cli_here):
     labels = [b"clear", b"r\xffin"] * (N // 2)
     path = _group_column_log(tmp_path, pa.array(labels, pa.binary()))
-    status, out, err = run_main(capsys, "audit", path, "--group-by", "g", "--bootstrap=0")
+    status, out, err = cli_here("audit", path, "--group-by", "g", "--bootstrap=0")
     assert_one_line(status, out, err, "--group-by", "column 'g'", "UTF-8", "data row 2")
 
 
-def test_binary_group_labels_in_utf8_are_read(tmp_path, capsys):
+def test_binary_group_labels_in_utf8_are_read(tmp_path, cli_here):
     path = _group_column_log(tmp_path, pa.array([b"clear", b"rain"] * (N // 2), pa.binary()))
-    document = audit_json(capsys, path, "--group-by", "g", "--bootstrap=0")
+    document = audit_json(cli_here, path, "--group-by", "g", "--bootstrap=0")
     assert [r["group"] for r in document["rows"]] == [None, "clear", "rain"]
 
 
@@ -278,9 +266,9 @@ def test_binary_group_labels_in_utf8_are_read(tmp_path, capsys):
     ],
     ids=["struct", "list", "map"],
 )
-def test_nested_group_columns_are_one_line(g, tmp_path, capsys):
+def test_nested_group_columns_are_one_line(g, tmp_path, cli_here):
     path = _group_column_log(tmp_path, g)
-    status, out, err = run_main(capsys, "audit", path, "--group-by", "g", "--bootstrap=0")
+    status, out, err = cli_here("audit", path, "--group-by", "g", "--bootstrap=0")
     assert_one_line(status, out, err, "--group-by", "column 'g'", str(g.type).split("<")[0])
 
 
@@ -293,9 +281,9 @@ def test_nested_group_columns_are_one_line(g, tmp_path, capsys):
     ],
     ids=["struct", "list", "binary"],
 )
-def test_nested_error_columns_are_one_line(e_p, tmp_path, capsys):
+def test_nested_error_columns_are_one_line(e_p, tmp_path, cli_here):
     path = _parquet(tmp_path, "e.parquet", e_p=e_p, e_v=np.random.default_rng(8).normal(size=N))
-    status, out, err = run_main(capsys, "audit", path, "--bootstrap=0")
+    status, out, err = cli_here("audit", path, "--bootstrap=0")
     assert_one_line(status, out, err, "--errors", "column 'e_p' is not numeric")
 
 
@@ -381,21 +369,21 @@ def test_a_fifo_with_a_writer_is_read_and_its_hash_recorded(example_log, tmp_pat
     assert manifest["input"]["sha256"] == hashlib.sha256(data).hexdigest()
 
 
-def test_a_socket_is_refused_in_one_line(tmp_path, capsys):
+def test_a_socket_is_refused_in_one_line(tmp_path, cli_here):
     path = tmp_path / "s.csv"
     with socket.socket(socket.AF_UNIX) as s:
         s.bind(str(path))
-        status, out, err = run_main(capsys, "audit", path)
+        status, out, err = cli_here("audit", path)
     assert_one_line(status, out, err, "socket", "not a log file")
 
 
-def test_a_character_device_is_refused_in_one_line(tmp_path, capsys):
+def test_a_character_device_is_refused_in_one_line(tmp_path, cli_here):
     path = tmp_path / "zero.csv"
     try:
         os.mknod(path, stat.S_IFCHR | 0o600, os.makedev(1, 5))  # what /dev/zero is
     except (PermissionError, OSError):
         pytest.skip("cannot make a device node here")
-    status, out, err = run_main(capsys, "audit", path)
+    status, out, err = cli_here("audit", path)
     assert_one_line(status, out, err, "character device", "not a log file")
 
 
@@ -450,12 +438,12 @@ def test_figure_titles_escape_labels():
     assert figure_text("a\nb$x^2$\x1b") == "a\\nb\\$x^2\\$\\x1b"
 
 
-def test_a_label_with_mathtext_draws(tmp_path, capsys):
+def test_a_label_with_mathtext_draws(tmp_path, cli_here):
     """'$' in a label is text, not a formula matplotlib would fail to parse."""
     labels = np.array(["$\\frac{$", "ok"] * (N // 2))
     path = write(errors_table(g=labels), tmp_path / "m.parquet")
-    status, _, err = run_main(
-        capsys, "audit", path, "--group-by", "g", "--bootstrap=0", "--out", tmp_path / "o"
+    status, _, err = cli_here(
+        "audit", path, "--group-by", "g", "--bootstrap=0", "--out", tmp_path / "o"
     )
     assert status == 0, err
     assert (tmp_path / "o" / "audit_scatter.png").is_file()
@@ -472,41 +460,41 @@ def test_a_label_with_mathtext_draws(tmp_path, capsys):
         (["--group-by", "p", "--estimate", "p_hat,v_hat", "--truth", "p,v"], "--truth"),
     ],
 )
-def test_group_by_an_audited_column_names_group_by(options, other, tmp_path, capsys):
+def test_group_by_an_audited_column_names_group_by(options, other, tmp_path, cli_here):
     table = errors_table(p=np.zeros(N), v=np.zeros(N), p_hat=np.arange(N), v_hat=np.ones(N))
     path = write(table, tmp_path / "l.csv")
-    status, out, err = run_main(capsys, "audit", path, *options)
+    status, out, err = cli_here("audit", path, *options)
     assert_one_line(status, out, err, "composim: error: --group-by: column", other)
 
 
-def test_a_literal_nan_is_counted_as_nan_not_as_missing(tmp_path, capsys):
+def test_a_literal_nan_is_counted_as_nan_not_as_missing(tmp_path, cli_here):
     text = "e_p,e_v\n" + "".join(f"{np.sin(i):.4f},{np.cos(3 * i):.4f}\n" for i in range(30))
     path = tmp_path / "n.csv"
     path.write_text(text + "nan,0.1\nNaN,0.2\n-nan,0.3\nNA,0.4\n0.5,\n")
-    status, out, err = run_main(capsys, "audit", path)
+    status, out, err = cli_here("audit", path)
     assert_one_line(status, out, err, "5 of 35 rows", "e_p: 1 missing, 3 NaN", "e_v: 1 missing")
 
 
-def test_sigmas_fit_alone_fits_every_module(tmp_path, capsys):
+def test_sigmas_fit_alone_fits_every_module(tmp_path, cli_here):
     path = write(errors_table(), tmp_path / "l.csv")
-    default = audit_json(capsys, path, "--bootstrap=20")
+    default = audit_json(cli_here, path, "--bootstrap=20")
     for sigmas in ("fit", "fit,fit", "FIT"):
-        document = audit_json(capsys, path, "--bootstrap=20", "--sigmas", sigmas)
+        document = audit_json(cli_here, path, "--bootstrap=20", "--sigmas", sigmas)
         assert document["rows"] == default["rows"], sigmas
         assert document["input"]["sigma_source"] == {"e_p": "fitted", "e_v": "fitted"}
 
 
-def test_sigmas_may_repeat_a_number_or_a_column(tmp_path, capsys):
+def test_sigmas_may_repeat_a_number_or_a_column(tmp_path, cli_here):
     path = write(errors_table(), tmp_path / "l.csv")
-    document = audit_json(capsys, path, "--bootstrap=0", "--sigmas", "0.5,0.5")
+    document = audit_json(cli_here, path, "--bootstrap=0", "--sigmas", "0.5,0.5")
     assert document["input"]["sigma_source"] == {"e_p": "declared", "e_v": "declared"}
-    document = audit_json(capsys, path, "--bootstrap=0", "--sigmas", "sigma_p,sigma_p")
+    document = audit_json(cli_here, path, "--bootstrap=0", "--sigmas", "sigma_p,sigma_p")
     assert document["input"]["sigma_source"] == {"e_p": "reported", "e_v": "reported"}
 
 
-def test_one_sigma_for_two_modules_is_one_grammatical_line(tmp_path, capsys):
+def test_one_sigma_for_two_modules_is_one_grammatical_line(tmp_path, cli_here):
     path = write(errors_table(), tmp_path / "l.csv")
-    status, out, err = run_main(capsys, "audit", path, "--sigmas", "sigma_p")
+    status, out, err = cli_here("audit", path, "--sigmas", "sigma_p")
     assert_one_line(status, out, err, "--sigmas: 1 entry for 2 modules (e_p, e_v)")
 
 

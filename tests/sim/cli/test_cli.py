@@ -2,12 +2,10 @@
 stderr, no traceback, nothing on stdout and nothing written (SPEC section 7)."""
 
 import json
-import signal
 
 import pytest
 
 from estimators.interfaces import INTERFACES, PAPER_INTERFACES
-from sim.cli import main
 
 # Bad values every command checks the same way. argparse needs `--opt=-x` for negatives.
 COMMON = [
@@ -89,21 +87,6 @@ SPECIFIC = {
 CASES = [(cmd, args) for cmd in SPECIFIC for args in COMMON + SPECIFIC[cmd]]
 
 
-def run_main(capsys, *args):
-    """Run `sim.cli.main` in this process: (exit status, stdout, stderr).
-
-    A fresh interpreter per case costs about 0.4 s; the whole matrix runs in-process, and
-    `test_bad_input_in_a_real_process` checks a sample through `python -m sim.cli`.
-    """
-    handler = signal.getsignal(signal.SIGTERM)  # main() installs its own
-    try:
-        status = main(list(args))
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    out, err = capsys.readouterr()
-    return status, out, err
-
-
 def assert_usage_error(status, out, err):
     """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
     assert status == 2, err
@@ -114,10 +97,10 @@ def assert_usage_error(status, out, err):
 
 
 @pytest.mark.parametrize("case", CASES, ids=[f"{c} {' '.join(a)}" for c, a in CASES])
-def test_bad_input_exits_2_with_one_error_line(case, capsys):
+def test_bad_input_exits_2_with_one_error_line(case, cli_here):
     """Every bad value of every command: exit 2 and one clear line, naming the option."""
     cmd, args = case
-    status, out, err = run_main(capsys, cmd, *args)
+    status, out, err = cli_here(cmd, *args)
     assert_usage_error(status, out, err)
     option = args[0].partition("=")[0]
     if option != "--no-such-option":
@@ -199,18 +182,18 @@ def _interfaces_of(command: str, out: str) -> list[str]:
 
 
 @pytest.mark.parametrize("command", list(SMALL))
-def test_all_is_every_registered_interface_and_paper_the_papers_four(command, capsys):
+def test_all_is_every_registered_interface_and_paper_the_papers_four(command, capsys, cli_here):
     """`all` is the registry, in every command (budget at its documented bound 0.5);
     `paper` is the paper's four; both are named in --help."""
     every = [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items()]
     for word, expected in (("all", every), ("paper", list(PAPER_INTERFACES))):
-        status, out, err = run_main(
-            capsys, command, *SMALL[command], "--interface", word, "--format", "json"
+        status, out, err = cli_here(
+            command, *SMALL[command], "--interface", word, "--format", "json"
         )
         assert status == 0, err
         names = _interfaces_of(command, out)
         assert sorted(names) == sorted(expected), (word, names)
-    assert _interfaces_of(command, run_main(capsys, command, *SMALL[command], "--format=json")[1])[
+    assert _interfaces_of(command, cli_here(command, *SMALL[command], "--format=json")[1])[
         :4
     ] == list(PAPER_INTERFACES)
     text = help_text(command)
@@ -218,8 +201,8 @@ def test_all_is_every_registered_interface_and_paper_the_papers_four(command, ca
     assert "paper: the paper's four" in " ".join(text.split())
 
 
-def test_trial_default_is_still_the_papers_four(capsys):
-    status, out, err = run_main(capsys, "trial", "--index=1", "--format=json")
+def test_trial_default_is_still_the_papers_four(cli_here):
+    status, out, err = cli_here("trial", "--index=1", "--format=json")
     assert status == 0, err
     assert _interfaces_of("trial", out) == list(PAPER_INTERFACES)
 

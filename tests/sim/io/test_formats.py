@@ -6,11 +6,9 @@ import csv
 import io
 import json
 import re
-import signal
 
 import pytest
 
-from sim.cli import main
 from sim.io.formats import flatten, to_csv
 
 ROW = {
@@ -65,28 +63,19 @@ def assert_tidy(text: str) -> None:
             assert not LIST_CELL.match(cell or ""), (column, cell)
 
 
-def run_main(capsys, *args):
-    handler = signal.getsignal(signal.SIGTERM)
-    try:
-        status = main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    return (status, *capsys.readouterr())
-
-
-def test_every_csv_a_command_writes_has_one_value_per_cell(tmp_path, capsys):
+def test_every_csv_a_command_writes_has_one_value_per_cell(tmp_path, cli_here):
     """audit (stdout and audit.csv), a sweep's results.csv with levels, run summaries;
     JSON keeps its lists."""
     log = tmp_path / "log.csv"
-    assert run_main(capsys, "audit", "--example", log)[0] == 0
-    status, out, err = run_main(capsys, "audit", log, "--bootstrap=20", "--format=csv")
+    assert cli_here("audit", "--example", log)[0] == 0
+    status, out, err = cli_here("audit", log, "--bootstrap=20", "--format=csv")
     assert status == 0, err
     assert_tidy(out)
     assert "correlation_0_1" in cells(out)[0] and "weights_1" in cells(out)[0]
-    status, out, err = run_main(capsys, "audit", log, "--bootstrap=20", "--out", tmp_path / "a")
+    status, out, err = cli_here("audit", log, "--bootstrap=20", "--out", tmp_path / "a")
     assert status == 0, err
     assert_tidy((tmp_path / "a" / "audit.csv").read_text())
-    status, out, _ = run_main(capsys, "audit", log, "--bootstrap=20", "--format=json")
+    status, out, _ = cli_here("audit", log, "--bootstrap=20", "--format=json")
     assert json.loads(out)["rows"][0]["weights"] == [1.0, 3.0]
 
     sweep = tmp_path / "s.toml"
@@ -94,7 +83,7 @@ def test_every_csv_a_command_writes_has_one_value_per_cell(tmp_path, capsys):
         'experiment = "openloop"\n[params]\nsamples = 100\nlevels = [0.5, 0.8, 0.95]\n'
         "[grid]\nrho = [0.0, 0.5]\n"
     )
-    status, out, err = run_main(capsys, "sweep", sweep, "--out", tmp_path / "s", "--format=csv")
+    status, out, err = cli_here("sweep", sweep, "--out", tmp_path / "s", "--format=csv")
     assert status == 0, err
     for text in (out, (tmp_path / "s" / "results.csv").read_text()):
         assert_tidy(text)
@@ -103,7 +92,7 @@ def test_every_csv_a_command_writes_has_one_value_per_cell(tmp_path, capsys):
 
     assert "levels_2" in pq.read_table(tmp_path / "s" / "results.parquet").column_names
 
-    status, _, err = run_main(capsys, "openloop", "--samples=100", "--out", tmp_path / "o")
+    status, _, err = cli_here("openloop", "--samples=100", "--out", tmp_path / "o")
     assert status == 0, err
     assert_tidy((tmp_path / "o" / "summary.csv").read_text())
 
