@@ -894,12 +894,15 @@ def work():
     while time.monotonic() - t0 < 3:
         sum(range(1000))
 
+kept = []
 for attempt in range(2):
     try:
         work()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if swallowed is None:  # as a C extension whose import the signal cut short can
             swallowed = time.monotonic()
+            if KEEP:  # as library code that catches it and keeps it
+                kept.append(exc)
             continue
         print(f"{time.monotonic() - swallowed:.3f}")
         sys.exit(0)
@@ -907,11 +910,14 @@ sys.exit(1)
 """
 
 
-def test_a_swallowed_interrupt_is_raised_again():
+@pytest.mark.parametrize("keep", [False, True], ids=["cleared", "kept"])
+def test_a_swallowed_interrupt_is_raised_again(keep):
     """An interrupt that library code swallows (NumPy's import clears it when it lands in
-    the registration of its types) is raised again moments later: the command stops."""
+    the registration of its types; other code may catch it and keep a reference) is raised
+    again moments later: the command stops."""
+    script = f"KEEP = {keep}\n" + SWALLOWING
     proc = subprocess.run(
-        [sys.executable, "-c", SWALLOWING], capture_output=True, text=True, cwd=ROOT, timeout=60
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=60
     )
     assert proc.returncode == 0, f"never raised again: {proc.stderr[-500:]}"
     assert float(proc.stdout) < GRACE_S

@@ -131,13 +131,30 @@ def _exception(signum: int) -> KeyboardInterrupt:
 
 def _repeat(signum, frame):
     """Raise the interrupt again if it was swallowed: a C extension whose import it cut
-    short may clear it (NumPy registering its types with `abc`), and the command would run
-    on. While the exception exists, it is on its way to main() (the clean-up on its path
-    runs undisturbed); once main() has it, the checks stop."""
+    short may clear it (NumPy registering its types with `abc`), or library code may catch
+    and keep it, and the command would run on. While the interrupted code handles it (an
+    `except` or `finally` on its path, or an error raised there), it is on its way to
+    main() and the clean-up runs undisturbed; once main() has it, the checks stop."""
     if _reported:
         signal.setitimer(signal.ITIMER_REAL, 0)
-    elif _received is not None and (_raised is None or _raised() is None):
+    elif _received is not None and not _on_its_way():
         raise _exception(_received)
+
+
+def _on_its_way() -> bool:
+    """Whether the interrupt raised last is among the exceptions being handled where the
+    signal handler was called (the handled one and those it was raised from or during)."""
+    raised = _raised() if _raised is not None else None
+    todo, seen = [sys.exc_info()[1]], set()
+    while todo:
+        exc = todo.pop()
+        if exc is None or id(exc) in seen:
+            continue
+        if raised is not None and exc is raised:
+            return True
+        seen.add(id(exc))
+        todo += [exc.__context__, exc.__cause__]
+    return False
 
 
 def _silence() -> None:
