@@ -619,3 +619,24 @@ def test_a_signal_just_after_the_temporary_file_is_made_leaves_nothing(
         else:
             run.write_parquet("trials.parquet", pa.table({"a": [1]}))
     assert not list((tmp_path / "run").glob("*.part"))
+
+
+def test_a_signal_before_the_first_manifest_leaves_no_directory(tmp_path, monkeypatch):
+    """Interrupted between making the run directory and writing its manifest: the folder
+    it made goes (an empty folder would stand where the run was asked for); a directory
+    that was there before stays."""
+    from sim.io import rundir
+
+    def interrupted(self, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rundir.RunDirectory, "_write_manifest", interrupted)
+    out = tmp_path / "a" / "run"
+    with pytest.raises(KeyboardInterrupt):
+        rundir.RunDirectory(out, command="test", config={})
+    assert not out.exists() and out.parent.exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    with pytest.raises(UsageError):
+        rundir.RunDirectory(mine, command="test", config={})
+    assert mine.is_dir()

@@ -247,10 +247,18 @@ class RunDirectory:
         force: bool = False,
         option: str = "--out",
     ):
+        self.path = Path(path)
+        self._creating = False  # this object may be making the directory: see _abandon
+        try:
+            self.lock = self._claim(force, option)
+            self._start(command, config)
+        except BaseException:
+            self._abandon()
+            raise
+
+    def _start(self, command: str, config: dict) -> None:
         from sim import __version__
 
-        self.path = Path(path)
-        self.lock = self._claim(force, option)
         self.files: list[str] = []
         self.manifest = {
             "status": "incomplete",
@@ -264,16 +272,31 @@ class RunDirectory:
             "files": {},
         }
         self._write_manifest()
+        self._creating = False  # the manifest is in: an interrupted run is one from now on
         self.write_text("config.toml", to_toml(config))
+
+    def _abandon(self) -> None:
+        """Undo a directory made here whose manifest was never written (a signal during
+        its creation): without it an empty folder would stand where the run was asked for,
+        which no later run could tell from anyone else's. Anything else in it stays."""
+        if self.lock is not None:
+            self.lock.release()
+        if self._creating and not os.path.lexists(self.path / MANIFEST):
+            with contextlib.suppress(OSError):
+                os.unlink(self.path / LOCK)  # a lock file made before its lock was held
+            with contextlib.suppress(OSError):
+                os.rmdir(self.path)  # only if empty
 
     def _claim(self, force: bool, option: str) -> RunLock:
         """Create the directory, or empty an existing one of composim's; lock it either way."""
         path = self.path
         if not os.path.lexists(path):
+            self._creating = True  # before mkdir: a signal may land the moment it returns
             try:
                 path.mkdir(parents=True)
                 return RunLock(path, option)
             except OSError as exc:
+                self._creating = False
                 if not (isinstance(exc, FileExistsError) and os.path.lexists(path)):
                     raise UsageError(
                         f"{option} '{path}': cannot create the directory ({exc.strerror})"
