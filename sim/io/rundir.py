@@ -96,6 +96,17 @@ def atomic_write_bytes(path: Path, data: bytes, *, sync: bool = True) -> None:
         check_regular_target(path)
     except OSError as exc:
         raise output_error(path, exc) or exc from None
+    with replacing(path) as (fd, _), os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        if sync:
+            os.fsync(f.fileno())
+
+
+@contextlib.contextmanager
+def replacing(path: Path):
+    """A new temporary file for a write to `path`, as (fd, name): renamed onto `path` when
+    the block ends, removed if it raises (a full or read-only disk: `OutputError`)."""
     tmp = temporary_name(path)
     try:
         try:
@@ -103,11 +114,7 @@ def atomic_write_bytes(path: Path, data: bytes, *, sync: bool = True) -> None:
         except OSError as exc:
             tmp = None  # not created (O_EXCL): nothing of ours to remove
             raise output_error(path, exc) or exc from None
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            if sync:
-                os.fsync(f.fileno())
+        yield fd, tmp
         os.chmod(tmp, _file_mode())  # created 0600; results are for everyone to read
         check_regular_target(path)  # again: a link or FIFO made meanwhile is not replaced
         os.replace(tmp, path)
@@ -356,25 +363,9 @@ class RunDirectory:
         import pyarrow.parquet as pq
 
         p = self.file(name)
-        tmp = temporary_name(p)
-        try:
-            try:
-                os.close(create_temporary(tmp))
-            except OSError as exc:
-                tmp = None  # not created (O_EXCL): nothing of ours to remove
-                raise output_error(p, exc) or exc from None
+        with replacing(p) as (fd, tmp):
+            os.close(fd)
             pq.write_table(table, str(tmp))
-            os.chmod(tmp, _file_mode())
-            check_regular_target(p)
-            os.replace(tmp, p)
-        except BaseException as exc:
-            if tmp is not None:
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(tmp)
-            failure = output_error(p, exc)
-            if failure is not None:
-                raise failure from None
-            raise
         return p
 
     def timing(self, stage: str, seconds: float) -> None:
