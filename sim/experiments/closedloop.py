@@ -11,7 +11,7 @@ import numpy as np
 from sim.engines import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch
 from sim.experiments import parameters as p
 from sim.model.deployment import Condition
-from sim.model.outcomes import TrialOutcomes, aggregate
+from sim.model.outcomes import OUTCOME_COLUMNS, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
 from sim.options import Option, config_fields
@@ -236,19 +236,14 @@ def trials_table(config: ClosedLoopConfig, result: ClosedLoopResult):
     def column(value) -> np.ndarray:
         return np.concatenate([value(c, o) for c, o in pairs])
 
-    dt = config.scenario.dt
+    outcomes = [o.columns(config.scenario.dt) for _, o in pairs]
     return pa.table(
         {
             "rho": column(lambda c, o: np.full(n, c.rho)),
             "interface": pa.DictionaryArray.from_arrays(codes, pa.array(names, pa.string())),
             "alpha": column(lambda c, o: np.full(n, c.alpha)),
             "trial": np.tile(np.arange(n, dtype=np.int64), len(pairs)),
-            "collided": column(lambda c, o: o.collided),
-            "swept_collided": column(lambda c, o: o.swept_collided),
-            "first_collision_step": column(lambda c, o: o.first_collision_step),
-            "stop_steps": column(lambda c, o: o.stop_steps),
-            "completion_time_s": column(lambda c, o: o.completion_time_s(dt)),
-            "timed_out": column(lambda c, o: o.timed_out),
+            **{k: np.concatenate([o[k] for o in outcomes]) for k in OUTCOME_COLUMNS},
         }
     )
 

@@ -33,6 +33,17 @@ class TrialOutcomes:
         """Time to the goal (the time at the timeout for timed-out trials) [s]."""
         return np.round(self.steps * dt, 9)
 
+    def columns(self, dt: float) -> dict[str, np.ndarray]:
+        """The per-trial outcome columns of a trials table, in order (`OUTCOME_COLUMNS`)."""
+        return {
+            "collided": self.collided,
+            "swept_collided": self.swept_collided,
+            "first_collision_step": self.first_collision_step,
+            "stop_steps": self.stop_steps,
+            "completion_time_s": self.completion_time_s(dt),
+            "timed_out": self.timed_out,
+        }
+
     def __len__(self) -> int:
         return int(self.collided.shape[0])
 
@@ -48,6 +59,15 @@ class TrialOutcomes:
         return all(np.array_equal(getattr(self, k), getattr(other, k)) for k in FIELDS)
 
 
+# The outcome columns of a per-trial table (trials.parquet, a sweep's parts), in order.
+OUTCOME_COLUMNS = (
+    "collided",
+    "swept_collided",
+    "first_collision_step",
+    "stop_steps",
+    "completion_time_s",
+    "timed_out",
+)
 FIELDS = (
     "collided",
     "swept_collided",

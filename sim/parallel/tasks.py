@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sim.model.outcomes import ConditionTotals, TrialOutcomes
+from sim.model.outcomes import OUTCOME_COLUMNS, ConditionTotals, TrialOutcomes
 from sim.parallel.sweepfile import GridPoint, Sweep
 
 
@@ -222,18 +222,7 @@ def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict
     return row
 
 
-TRIAL_COLUMNS = (
-    "rho",
-    "interface",
-    "alpha",
-    "trial",
-    "collided",
-    "swept_collided",
-    "first_collision_step",
-    "stop_steps",
-    "completion_time_s",
-    "timed_out",
-)
+TRIAL_COLUMNS = ("rho", "interface", "alpha", "trial", *OUTCOME_COLUMNS)
 
 
 def trial_part(sweep: Sweep, task: Task, outcomes: TrialOutcomes):
@@ -257,12 +246,7 @@ def trial_part(sweep: Sweep, task: Task, outcomes: TrialOutcomes):
         "interface": constant("interface", point.params["interface"]),
         "alpha": constant("alpha", point.params["alpha"]),
         "trial": pa.array(np.arange(task.first_trial, task.first_trial + n, dtype=np.int64)),
-        "collided": outcomes.collided,
-        "swept_collided": outcomes.swept_collided,
-        "first_collision_step": outcomes.first_collision_step,
-        "stop_steps": outcomes.stop_steps,
-        "completion_time_s": outcomes.completion_time_s(point.config.scenario.dt),
-        "timed_out": outcomes.timed_out,
+        **outcomes.columns(point.config.scenario.dt),
     }
     for key in sweep.varying:
         if key not in columns:

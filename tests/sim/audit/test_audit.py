@@ -6,7 +6,6 @@ synthetic logs; the count must lie in the central 99.9% range of Binomial(REPS, 
 
 import hashlib
 import json
-import signal
 from dataclasses import replace
 
 import numpy as np
@@ -19,7 +18,6 @@ from estimators.interfaces import Budget, Independence, Oracle, Robust
 from estimators.modules import MarginalReport
 from sim import audit
 from sim.audit import coverage
-from sim.cli import main
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.io.formats import to_json
 
@@ -439,16 +437,11 @@ BAD_INPUT = {
 
 
 @pytest.mark.parametrize("case", list(BAD_INPUT))
-def test_cli_bad_input_is_one_clear_line(case, tmp_path, capsys):
+def test_cli_bad_input_is_one_clear_line(case, tmp_path, cli_here):
     """Exit 2, one line `composim: error: ...` naming the problem, no traceback (in this
     process; tests/test_reliability.py runs bad input in real processes)."""
     make_args, expected = BAD_INPUT[case]
-    handler = signal.getsignal(signal.SIGTERM)
-    try:
-        status = main(make_args(tmp_path))
-    finally:
-        signal.signal(signal.SIGTERM, handler)
-    stdout, err = capsys.readouterr()
+    status, stdout, err = cli_here(*make_args(tmp_path))
     assert status == 2, err
     assert err.startswith("composim: error: ") and err.count("\n") == 1, err
     for message in (expected,) if isinstance(expected, str) else expected:
