@@ -179,10 +179,11 @@ class Copula:
     def cdf_grid(self, theta: float, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """C(u_i, v_j) of the Archimedean copulas on the grid u x v, shape (len(u), len(v)).
 
-        Bit for bit `cdf(theta, U, V)` of the meshgrid (U, V). For Clayton and Gumbel each
-        term that depends on one axis only (u^-theta, (-ln u)^theta) is computed once per
-        grid line and broadcast: the same operation on the same operand as cell by cell,
-        one transcendental function per cell instead of three.
+        Bit for bit `cdf(theta, U, V)` of the meshgrid (U, V). Each term that depends on one
+        axis only (Clayton's u^-theta, Gumbel's (-ln u)^theta, Frank's e^{-theta u} and
+        e^{theta u - theta}) is computed once per grid line and broadcast: the same operation
+        on the same operand as cell by cell, so one or two transcendental functions per cell
+        instead of three or four.
         """
         u = np.asarray(u, dtype=float)
         v = np.asarray(v, dtype=float)
@@ -191,8 +192,21 @@ class Copula:
         if self.kind == "gumbel":
             a, b = (-np.log(u)) ** theta, (-np.log(v)) ** theta
             return np.exp(-((a[:, None] + b[None, :]) ** (1.0 / theta)))
-        uu, vv = np.meshgrid(u, v, indexing="ij")  # Frank's terms mix both axes
-        return self.cdf(theta, uu, vv)
+        if self.kind == "frank":
+            if abs(theta) < 1e-9:
+                return np.multiply.outer(u, v)
+            if theta < 0:
+                return u[:, None] - self.cdf_grid(-theta, u, 1.0 - v)
+            # theta min(u, v) is min(theta u, theta v) exactly (theta > 0), so the cell's m
+            # and M are the grid lines' theta u and theta v, and so are e^{-M} and e^{m-theta}
+            tu, tv = (theta * u)[:, None], (theta * v)[None, :]
+            u_is_min = tu <= tv
+            m, big = np.where(u_is_min, tu, tv), np.where(u_is_min, tv, tu)
+            exp_neg_big = np.where(u_is_min, np.exp(-tv), np.exp(-tu))
+            exp_m_theta = np.where(u_is_min, np.exp(tu - theta), np.exp(tv - theta))
+            inner = 1.0 + np.exp(m - big) - exp_neg_big - exp_m_theta
+            return (m - np.log(inner) + np.log1p(-np.exp(-theta))) / theta
+        raise AssertionError(self.kind)
 
 
 def _gumbel_pair(theta: float, s: np.ndarray, t: np.ndarray):
@@ -315,11 +329,15 @@ def _standardised(marginal: Marginal, copula: Copula, theta: float, z1, z2):
 
 @functools.cache
 def _hoeffding_grid(marginal: Marginal, cells: int = 600, reach: float = 9.0):
-    """Midpoint uniforms and quantile increments of a grid in normal-score space."""
+    """Midpoint uniforms u, quantile increments and the independence copula u_i u_j of a
+    grid in normal-score space (shared: read only)."""
     edges = np.linspace(-reach, reach, cells + 1)
     x = marginal.from_normal_score(edges)
-    mid = 0.5 * (edges[1:] + edges[:-1])
-    return ndtr(mid), np.diff(x)
+    u = ndtr(0.5 * (edges[1:] + edges[:-1]))
+    grid = (u, np.diff(x), np.multiply.outer(u, u))
+    for a in grid:
+        a.flags.writeable = False
+    return grid
 
 
 def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
@@ -334,10 +352,12 @@ def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
         z, w = _gauss_hermite()
         a, b = _standardised(marginal, copula, theta, z[0], z[1])
         return float(np.sum(w * a * b) - np.sum(w * a) * np.sum(w * b))
-    u, dx = _hoeffding_grid(marginal)
+    u, dx, independent = _hoeffding_grid(marginal)
     with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
-        excess = copula.cdf_grid(theta, u, u) - np.multiply.outer(u, u)
-    return float(dx @ np.nan_to_num(excess) @ dx)
+        excess = copula.cdf_grid(theta, u, u) - independent
+    if not np.isfinite(excess).all():  # (an overflow at the grid's edge)
+        excess = np.nan_to_num(excess)
+    return float(dx @ excess @ dx)
 
 
 @functools.cache

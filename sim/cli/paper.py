@@ -15,7 +15,7 @@ from sim import options as opt
 from sim.experiments import parameters
 from sim.experiments.extensions import EXTENSIONS_DIR
 from sim.experiments.paper import PaperConfig, PaperRun, compute, timed
-from sim.io.formats import to_csv, to_json
+from sim.io.formats import to_csv
 from sim.io.results import RESULTS
 from sim.io.rundir import RunDirectory
 from sim.parallel.pool import abandon, worker_pool
@@ -78,7 +78,7 @@ def write_results(paper: PaperRun, run: RunDirectory, log: StageLog) -> None:
 
     results, timings = paper.results, paper.timings
     t0 = time.perf_counter()
-    run.write_text(RESULTS, to_json(results))
+    run.write_text(RESULTS, paper.results_json)
     for name, text in report.render_tables(results).items():
         run.write_text(name, text)
     timings["tables"] = time.perf_counter() - t0

@@ -98,12 +98,12 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
         true_std = float(np.sqrt(max(float(law.composed_variance(h)), 0.0)))
         e_p, e_v = law.from_standard_normals(cal_z[..., 0], cal_z[..., 1])
         calibration = np.stack([e_p, e_v], axis=-1)  # (reps, n_max, 2)
-        t_p, t_v = law.from_standard_normals(test_z[0], test_z[1])
-        abs_test = np.abs(composed_error(t_p, t_v, h))  # (reps, test_samples)
-        for n_cal in config.n_cal:
-            c = sample_covariance(calibration[:, :n_cal])
-            std = np.sqrt(covariance_sum_variance(c, h))
-            tested = np.mean(abs_test <= (z_c * std)[:, None], axis=1)
+        stds = [
+            np.sqrt(covariance_sum_variance(sample_covariance(calibration[:, :n_cal]), h))
+            for n_cal in config.n_cal
+        ]
+        test_coverage = held_out_coverage(law, test_z, h, np.stack([z_c * s for s in stds]))
+        for n_cal, std, tested in zip(config.n_cal, stds, test_coverage, strict=True):
             if law.is_gaussian:
                 analytic = metrics.analytic_coverage(std, true_std, config.level)
                 within = np.abs(analytic - config.level) <= config.tolerance
@@ -130,3 +130,41 @@ def run_calibration_study(config: CalibrationStudyConfig) -> list[dict]:
                 }
             )
     return rows
+
+
+TEST_CHUNK = 1 << 16  # test errors handled at a time [samples]: the temporaries stay in cache
+
+
+def held_out_coverage(law, test_z: np.ndarray, h: float, half_widths: np.ndarray) -> np.ndarray:
+    """Fraction of each repetition's test errors inside each of its intervals.
+
+    Args:
+        law: The error law (maps the test normals to errors).
+        test_z: The test normals, shape (2, reps, test_samples).
+        h: The horizon [s].
+        half_widths: Interval half-widths [m], shape (k, reps).
+
+    Returns:
+        covered[k, r] = mean over rep r's test samples of |e_h| <= half_widths[k, r],
+        shape (k, reps).
+
+    Repetitions are taken a few at a time so that the composed errors and comparisons
+    never leave the cache; each repetition's fraction is computed from its own row as in
+    one pass over all of them, so the values do not depend on the chunk. Only the Gaussian
+    law maps the normals chunk by chunk: a copula law's map need not be elementwise (the
+    Gumbel copula's Newton solve stops on the whole array), so it maps them all at once.
+    """
+    reps = test_z.shape[1]
+    covered = np.empty(half_widths.shape)
+    errors = None if law.is_gaussian else law.from_standard_normals(test_z[0], test_z[1])
+    step = max(1, TEST_CHUNK // max(test_z.shape[2], 1))
+    for r0 in range(0, reps, step):
+        rows = slice(r0, min(r0 + step, reps))
+        if errors is None:
+            t_p, t_v = law.from_standard_normals(test_z[0, rows], test_z[1, rows])
+        else:
+            t_p, t_v = errors[0][rows], errors[1][rows]
+        abs_test = np.abs(composed_error(t_p, t_v, h))
+        for k, half in enumerate(half_widths[:, rows]):
+            covered[k, rows] = np.mean(abs_test <= half[:, None], axis=1)
+    return covered

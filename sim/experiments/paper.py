@@ -342,6 +342,7 @@ class PaperRun:
     Attributes:
         config: The protocol that ran.
         results: The results document (JSON types only), as results.json holds it.
+        results_json: The text of results.json (`to_json(results)`, encoded once).
         replays: Instructive trial id -> its replay under every interface.
         timings: Stage -> wall time [s].
         main: The main closed-loop suite, trial by trial.
@@ -350,6 +351,7 @@ class PaperRun:
 
     config: PaperConfig
     results: dict
+    results_json: str
     replays: dict[str, TrialReplay] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     main: ClosedLoopResult | None = None
@@ -461,10 +463,10 @@ def compute(config: PaperConfig, executor: Executor, log: Stages | None = None) 
     trials, replays = _stage(
         log, timings, "trials", lambda tr: f"{len(tr[1])} instructive trials replayed"
     )(replay_instructive_trials, config, main)
-    results = results_document(
+    results, text = results_document(
         config, openloop, calibration, checks, main, sens, beyond, trials, loops["comparisons"]
     )
-    return PaperRun(config, results, replays, timings, main, sens)
+    return PaperRun(config, results, text, replays, timings, main, sens)
 
 
 def closed_form_checks(config: PaperConfig) -> dict:
@@ -495,8 +497,8 @@ def replay_instructive_trials(
 
 def results_document(
     config, openloop, calibration, checks, main, sens, beyond, trials, paired=None
-) -> dict:
-    """Every number of the run as results.json holds it (JSON types only).
+) -> tuple[dict, str]:
+    """Every number of the run as results.json holds it (JSON types only), and its text.
 
     `paired` is `comparisons` of the main suite when already computed.
     """
@@ -527,7 +529,8 @@ def results_document(
         },
     }
     # Through JSON and back, so what the tables are rendered from is what results.json holds.
-    return json.loads(to_json(results))
+    text = to_json(results)
+    return json.loads(text), text
 
 
 def _stage(log: Stages, timings: dict, name: str, detail):

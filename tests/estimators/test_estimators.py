@@ -333,13 +333,13 @@ def test_predict_is_mean_plus_horizon_velocity():
     [
         ("clayton", (1e-6, 0.3, 2.0, 14.0)),
         ("gumbel", (1.0, 1.0000001, 2.5, 20.0)),
-        ("frank", (-30.0, -1e-10, 1e-10, 4.0, 38.0)),
+        ("frank", (-50.0, -30.0, -2.5, -1e-10, 1e-10, 0.7, 4.0, 38.0, 50.0)),
     ],
 )
 def test_copula_cdf_on_a_grid_is_the_cellwise_cdf_bit_for_bit(kind, thetas):
     from estimators.copulas import Copula, Marginal, _hoeffding_grid
 
-    u, _ = _hoeffding_grid(Marginal("t", 5.0))
+    u = _hoeffding_grid(Marginal("t", 5.0))[0]
     v = np.linspace(1e-12, 1.0 - 1e-12, 57)
     copula = Copula(kind)
     for theta in thetas:
