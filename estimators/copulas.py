@@ -11,6 +11,7 @@ requested rho.
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -354,10 +355,32 @@ def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
         return float(np.sum(w * a * b) - np.sum(w * a) * np.sum(w * b))
     u, dx, independent = _hoeffding_grid(marginal)
     with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
-        excess = copula.cdf_grid(theta, u, u) - independent
+        excess = _cdf_on_square(copula, theta, u) - independent
     if not np.isfinite(excess).all():  # (an overflow at the grid's edge)
         excess = np.nan_to_num(excess)
     return float(dx @ excess @ dx)
+
+
+_SQUARE_BLOCKS = 8  # row blocks of the square grid, each computed from its diagonal on
+
+
+def _cdf_on_square(copula: Copula, theta: float, u: np.ndarray) -> np.ndarray:
+    """`copula.cdf_grid(theta, u, u)`, computing each cell of a symmetric grid once.
+
+    Clayton, Gumbel and Frank with theta >= 0 compute C(u_i, u_j) and C(u_j, u_i) from the
+    same operands in the same order (a sum of the two axes' terms, or their min and max),
+    so the grid is symmetric bit for bit and each block below the diagonal is the transpose
+    of one above it. Frank with theta < 0 (u - C(u, 1 - v)) is not: it is computed whole.
+    """
+    if copula.kind == "frank" and theta <= -1e-9:
+        return copula.cdf_grid(theta, u, u)
+    n = u.size
+    out = np.empty((n, n))
+    edges = np.linspace(0, n, _SQUARE_BLOCKS + 1).astype(int)
+    for a, b in itertools.pairwise(edges.tolist()):
+        out[a:b, a:] = copula.cdf_grid(theta, u[a:b], u[a:])
+        out[b:, a:b] = out[a:b, b:].T
+    return out
 
 
 @functools.cache

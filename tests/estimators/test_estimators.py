@@ -348,3 +348,23 @@ def test_copula_cdf_on_a_grid_is_the_cellwise_cdf_bit_for_bit(kind, thetas):
             grid, cells = copula.cdf_grid(theta, u, v), copula.cdf(theta, uu, vv)
         assert grid.shape == (u.size, v.size)
         assert np.array_equal(grid, cells, equal_nan=True), (kind, theta)
+
+
+@pytest.mark.parametrize(
+    ("kind", "thetas"),
+    [
+        ("clayton", (1e-6, 0.3, 2.0, 14.0, 40.0)),
+        ("gumbel", (1.0, 1.0000001, 2.5, 20.0, 25.0)),
+        ("frank", (-50.0, -2.5, -1e-10, 0.0, 1e-10, 0.7, 38.0, 50.0)),
+    ],
+)
+def test_the_square_grid_from_its_upper_blocks_is_the_whole_grid_bit_for_bit(kind, thetas):
+    from estimators.copulas import Copula, Marginal, _cdf_on_square, _hoeffding_grid
+
+    copula = Copula(kind)
+    for marginal in (Marginal("t", 5.0), Marginal("uniform")):
+        u = _hoeffding_grid(marginal)[0]
+        for theta in thetas:
+            with np.errstate(all="ignore"):
+                square, whole = _cdf_on_square(copula, theta, u), copula.cdf_grid(theta, u, u)
+            assert np.array_equal(square, whole, equal_nan=True), (kind, marginal, theta)
