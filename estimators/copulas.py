@@ -134,15 +134,9 @@ class Copula:
         """
         if self.kind == "gaussian":
             return z1, theta * z1 + np.sqrt(max(1.0 - theta * theta, 0.0)) * z2
-        u = np.clip(ndtr(z1), _EPS, 1.0 - _EPS)
-        t = np.clip(ndtr(z2), _EPS, 1.0 - _EPS)
+        u, t = _uniforms(z1), _uniforms(z2)
         if self.kind == "t":
-            # conditional inverse of the t copula (Demarta & McNeil 2005)
-            nu = self.df
-            y1 = stdtrit(nu, u)
-            scale = np.sqrt((nu + y1 * y1) * max(1.0 - theta * theta, 0.0) / (nu + 1.0))
-            y2 = theta * y1 + scale * stdtrit(nu + 1.0, t)
-            return u, stdtr(nu, y2)
+            return u, self.t_conditional(theta, *self.t_quantiles(u, t))
         if self.kind == "clayton":
             v = (u ** (-theta) * (t ** (-theta / (1.0 + theta)) - 1.0) + 1.0) ** (-1.0 / theta)
             return u, v
@@ -158,6 +152,17 @@ class Copula:
         if self.kind == "gumbel":
             return _gumbel_pair(theta, u, t)
         raise AssertionError(self.kind)
+
+    def t_quantiles(self, u: np.ndarray, t: np.ndarray):
+        """The t copula's terms that do not depend on theta: (t_nu^-1(u), t_{nu+1}^-1(t))."""
+        return stdtrit(self.df, u), stdtrit(self.df + 1.0, t)
+
+    def t_conditional(self, theta: float, y1: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The t copula's second uniform from `t_quantiles`: its conditional inverse
+        (Demarta & McNeil 2005)."""
+        nu = self.df
+        scale = np.sqrt((nu + y1 * y1) * max(1.0 - theta * theta, 0.0) / (nu + 1.0))
+        return stdtr(nu, theta * y1 + scale * q)
 
     def cdf(self, theta: float, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """C(u, v) of the Archimedean copulas (Clayton, Gumbel, Frank)."""
@@ -208,6 +213,11 @@ class Copula:
             inner = 1.0 + np.exp(m - big) - exp_neg_big - exp_m_theta
             return (m - np.log(inner) + np.log1p(-np.exp(-theta))) / theta
         raise AssertionError(self.kind)
+
+
+def _uniforms(z: np.ndarray) -> np.ndarray:
+    """Phi(z), kept strictly inside (0, 1)."""
+    return np.clip(ndtr(z), _EPS, 1.0 - _EPS)
 
 
 def _gumbel_pair(theta: float, s: np.ndarray, t: np.ndarray):
@@ -329,6 +339,22 @@ def _standardised(marginal: Marginal, copula: Copula, theta: float, z1, z2):
 
 
 @functools.cache
+def _quadrature_terms(marginal: Marginal, copula: Copula):
+    """What `_standardised` computes at the Gauss-Hermite nodes whatever theta is: the first
+    error, and for the t copula its `t_quantiles` (a brentq solve evaluates the
+    correlation at a dozen thetas; these terms are computed once, from the same operands)."""
+    z1, z2 = _gauss_hermite()[0]
+    if copula.kind == "gaussian":
+        first, theta_free = marginal.from_normal_score(z1), ()
+    else:
+        u = _uniforms(z1)
+        first, theta_free = marginal.from_uniform(u), copula.t_quantiles(u, _uniforms(z2))
+    for a in (first, *theta_free):
+        a.flags.writeable = False  # shared by every call
+    return first, theta_free
+
+
+@functools.cache
 def _hoeffding_grid(marginal: Marginal, cells: int = 600, reach: float = 9.0):
     """Midpoint uniforms u, quantile increments and the independence copula u_i u_j of a
     grid in normal-score space (shared: read only)."""
@@ -351,7 +377,11 @@ def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
     """
     if copula.kind in ("gaussian", "t"):
         z, w = _gauss_hermite()
-        a, b = _standardised(marginal, copula, theta, z[0], z[1])
+        a, theta_free = _quadrature_terms(marginal, copula)
+        if copula.kind == "gaussian":  # as `_standardised`, from the terms kept
+            b = marginal.from_normal_score(copula.sample(theta, z[0], z[1])[1])
+        else:
+            b = marginal.from_uniform(copula.t_conditional(theta, *theta_free))
         return float(np.sum(w * a * b) - np.sum(w * a) * np.sum(w * b))
     u, dx, independent = _hoeffding_grid(marginal)
     with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):

@@ -368,3 +368,26 @@ def test_the_square_grid_from_its_upper_blocks_is_the_whole_grid_bit_for_bit(kin
             with np.errstate(all="ignore"):
                 square, whole = _cdf_on_square(copula, theta, u), copula.cdf_grid(theta, u, u)
             assert np.array_equal(square, whole, equal_nan=True), (kind, marginal, theta)
+
+
+@pytest.mark.parametrize("copula_name", ["gaussian", "t:4"])
+@pytest.mark.parametrize("marginal_name", ["laplace", "t:5"])
+def test_the_quadrature_correlation_from_kept_terms_is_the_direct_one_bit_for_bit(
+    copula_name, marginal_name
+):
+    """pearson_rho keeps the terms of the map that do not depend on theta; the quadrature
+    of `_standardised` at the same nodes gives the same float."""
+    from estimators.copulas import (
+        _gauss_hermite,
+        _standardised,
+        parse_copula,
+        parse_marginal,
+        pearson_rho,
+    )
+
+    copula, marginal = parse_copula(copula_name), parse_marginal(marginal_name)
+    z, w = _gauss_hermite()
+    for theta in (-0.95, -0.4, 0.0, 0.3, 0.85, 1.0):
+        a, b = _standardised(marginal, copula, theta, z[0], z[1])
+        direct = float(np.sum(w * a * b) - np.sum(w * a) * np.sum(w * b))
+        assert pearson_rho(marginal, copula, theta) == direct, theta
