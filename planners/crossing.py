@@ -132,8 +132,7 @@ def certain_band(variance: np.ndarray, radius: float, alpha: float):
     if smooth.any() and radius >= 0:
         v = variance[smooth]
         high, low = alpha + 2 * RISK_ROUNDING, alpha - 2 * RISK_ROUNDING
-        stop_below[smooth] = _last_point_at_least(v, radius, high)
-        go_above[smooth] = _first_point_below(v, radius, low)
+        stop_below[smooth], go_above[smooth] = _certified_points(v, radius, high, low)
     return stop_below, go_above
 
 
@@ -148,7 +147,8 @@ def _far(variance, radius):
 
 
 def _bisect(variance, radius, lo, hi, target):
-    """Shrink [lo, hi] keeping risk(lo) >= target > risk(hi), to adjacent floats."""
+    """Shrink [lo, hi] keeping risk(lo) >= target > risk(hi), to adjacent floats
+    (elementwise: each element's interval shrinks as if it were alone)."""
     for _ in range(2100):
         mid = lo + 0.5 * (hi - lo)
         moved = (mid > lo) & (mid < hi)
@@ -160,32 +160,29 @@ def _bisect(variance, radius, lo, hi, target):
     return lo, hi
 
 
-def _last_point_at_least(variance, radius, target):
-    """A mean m >= 0 with risk(m) >= target (0 when risk(0) is below it) [m]."""
-    far = _far(variance, radius)
-    at_zero = _risk(np.zeros(variance.shape), variance, radius) >= target
-    at_far = _risk(far, variance, radius) >= target
-    point = np.where(at_far, far, 0.0)
-    cross = at_zero & ~at_far
-    if cross.any():
-        point[cross], _ = _bisect(
-            variance[cross], radius, np.zeros(cross.sum()), far[cross], target
-        )
-    return point
+def _certified_points(variance, radius, high, low):
+    """For each variance, (a mean m >= 0 with risk(m) >= high, a mean with risk < low) [m].
 
-
-def _first_point_below(variance, radius, target):
-    """A mean m with risk(m) < target (-1 when risk(0) is already below; inf if none) [m]."""
+    The first is 0 when risk(0) is already below `high` (and `far` when risk(far) is not);
+    the second is -1 when risk(0) is already below `low`, inf when no mean is. Both searches
+    run as one bisection over every element.
+    """
     far = _far(variance, radius)
-    at_zero = _risk(np.zeros(variance.shape), variance, radius) < target
-    at_far = _risk(far, variance, radius) < target
-    point = np.where(at_zero, -1.0, np.inf)
-    cross = ~at_zero & at_far
-    if cross.any():
-        _, point[cross] = _bisect(
-            variance[cross], radius, np.zeros(cross.sum()), far[cross], target
+    at_zero = _risk(np.zeros(variance.shape), variance, radius)
+    at_far = _risk(far, variance, radius)
+    stop = np.where(at_far >= high, far, 0.0)
+    go = np.where(at_zero < low, -1.0, np.inf)
+    cross_stop = (at_zero >= high) & ~(at_far >= high)
+    cross_go = ~(at_zero < low) & (at_far < low)
+    n = int(cross_stop.sum())
+    if n or cross_go.any():
+        v = np.concatenate([variance[cross_stop], variance[cross_go]])
+        target = np.concatenate([np.full(n, high), np.full(v.size - n, low)])
+        lo, hi = _bisect(
+            v, radius, np.zeros(v.size), np.concatenate([far[cross_stop], far[cross_go]]), target
         )
-    return point
+        stop[cross_stop], go[cross_go] = lo[:n], hi[n:]
+    return stop, go
 
 
 @dataclass(frozen=True)
