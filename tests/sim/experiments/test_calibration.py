@@ -188,3 +188,26 @@ def test_cli_calibration_json(cli):
     rows = json.loads(out)["rows"]
     assert [(r["rho"], r["n_cal"]) for r in rows] == [(-0.9, 25), (-0.9, 100)]
     assert all(set(r) == ROW_KEYS for r in rows)
+
+
+@pytest.mark.parametrize(("marginals", "dependence"), [("gaussian", "gaussian"), ("t:5", "gumbel")])
+@pytest.mark.parametrize("chunk", [1, 700, 1 << 16, 1 << 30])
+def test_held_out_coverage_is_the_whole_array_computation_bit_for_bit(
+    monkeypatch, marginals, dependence, chunk
+):
+    """Taken a few repetitions at a time (any chunk size, down to part of one repetition's
+    row), each repetition's coverage is the one of a single pass over all of them."""
+    import sim.experiments.calibration as calibration
+    from estimators.composition import composed_error
+
+    config = CalibrationStudyConfig(
+        reps=23, test_samples=301, marginals=marginals, dependence=dependence
+    )
+    law = config.error_law(0.6)
+    z = np.random.default_rng(5).standard_normal((2, config.reps, config.test_samples))
+    half = np.random.default_rng(6).uniform(0.1, 1.5, (3, config.reps))
+    abs_e = np.abs(composed_error(*law.from_standard_normals(z[0], z[1]), config.horizon))
+    whole = np.stack([np.mean(abs_e <= hw[:, None], axis=1) for hw in half])
+    monkeypatch.setattr(calibration, "TEST_CHUNK", chunk)
+    got = calibration.held_out_coverage(law, z, config.horizon, half)
+    assert np.array_equal(got, whole)
