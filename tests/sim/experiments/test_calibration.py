@@ -195,8 +195,10 @@ def test_cli_calibration_json(cli):
 def test_held_out_coverage_is_the_whole_array_computation_bit_for_bit(
     monkeypatch, marginals, dependence, chunk
 ):
-    """Taken a few repetitions at a time (any chunk size, down to part of one repetition's
-    row), each repetition's coverage is the one of a single pass over all of them."""
+    """Taken a few repetitions at a time (any chunk size, down to one repetition), each
+    repetition's coverage is the one of a single pass over all of them. The half-widths are
+    test errors themselves, so an error that moved by one ulp would move its coverage (the
+    Gumbel copula's map, taken per chunk, moves about 7% of them at rho = 0.6)."""
     import sim.experiments.calibration as calibration
     from estimators.composition import composed_error
 
@@ -205,8 +207,9 @@ def test_held_out_coverage_is_the_whole_array_computation_bit_for_bit(
     )
     law = config.error_law(0.6)
     z = np.random.default_rng(5).standard_normal((2, config.reps, config.test_samples))
-    half = np.random.default_rng(6).uniform(0.1, 1.5, (3, config.reps))
     abs_e = np.abs(composed_error(*law.from_standard_normals(z[0], z[1]), config.horizon))
+    picks = np.random.default_rng(6).integers(0, config.test_samples, (8, config.reps))
+    half = np.take_along_axis(abs_e.T, picks, axis=0)  # (8, reps): errors of each rep
     whole = np.stack([np.mean(abs_e <= hw[:, None], axis=1) for hw in half])
     monkeypatch.setattr(calibration, "TEST_CHUNK", chunk)
     got = calibration.held_out_coverage(law, z, config.horizon, half)
