@@ -13,7 +13,6 @@ matplotlib's Agg canvas directly (no pyplot, no global backend state).
 
 from __future__ import annotations
 
-import io
 import itertools
 import re
 
@@ -24,6 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from sim.audit.text import shown
+from viz.figures import png
 from viz.figures.paper import RC, interface_style
 
 DPI = 130  # [dots per inch]
@@ -70,9 +70,7 @@ def _new_figure(cols: int, rows: int) -> tuple[Figure, np.ndarray]:
 
 
 def _png(fig: Figure) -> bytes:
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI, metadata={"Software": None})
-    return buffer.getvalue()
+    return png.to_png(fig, DPI)
 
 
 def figure_text(text) -> str:

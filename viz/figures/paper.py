@@ -13,7 +13,6 @@ has its own marker and dash pattern. Figures are drawn on matplotlib's Agg canva
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import dataclass
 
@@ -22,6 +21,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, NullLocator
+
+from viz.figures import png
 
 
 @dataclass(frozen=True)
@@ -344,9 +345,8 @@ FIGURES = {"figure1.png": figure1, "figure2.png": figure2, "reliability.png": re
 
 
 def to_png(fig: Figure) -> bytes:
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI, metadata={"Software": None})
-    return buffer.getvalue()
+    """A paper figure as PNG bytes at `DPI`."""
+    return png.to_png(fig, DPI)
 
 
 def render_figures(results: dict) -> dict[str, bytes]:
