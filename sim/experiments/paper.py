@@ -408,9 +408,13 @@ def paper_jobs(config: PaperConfig) -> list[tuple[tuple, object, tuple]]:
     jobs += [(("dependence", m, d), dependence_cell, (beyond, m, d)) for m, d in cells]
     # one job: the study is memory-bound, two of its rhos at once would share the bandwidth
     jobs += [(("calibration",), calibration_stage, (calibration,))]
+    # the checks before the open loop's parts: importing scipy.stats makes them the longer
+    jobs += [(("analytic",), closed_form_checks, (config,))]
     parts = openloop_jobs(ol, config.check_rho, config.table_rho, config.response_ratios)
-    jobs += [(("openloop", rho), openloop_part, args) for rho, args in parts.items()]
-    jobs += [(("analytic",), closed_form_checks, (config,)), (("maps",), extension_maps, (beyond,))]
+    # the parts with a variance response are about twice as long
+    by_cost = sorted(parts.items(), key=lambda part: -len(part[1][3]))
+    jobs += [(("openloop", rho), openloop_part, args) for rho, args in by_cost]
+    jobs += [(("maps",), extension_maps, (beyond,))]
     return jobs
 
 
