@@ -391,7 +391,7 @@ def pearson_rho(marginal: Marginal, copula: Copula, theta: float) -> float:
     return float(dx @ excess @ dx)
 
 
-_SQUARE_BLOCKS = 8  # row blocks of the square grid, each computed from its diagonal on
+_SQUARE_BLOCKS = 8  # row blocks of a square grid; each is computed from the diagonal rightwards
 
 
 def _cdf_on_square(copula: Copula, theta: float, u: np.ndarray) -> np.ndarray:
