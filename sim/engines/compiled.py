@@ -22,8 +22,9 @@ them over many parameter points).
 
 Trials are processed one block of `TRIAL_BLOCK` at a time, every condition of the batch on
 the block while its normals are in cache, and the block draws only the steps its trials
-still need. Blocks are independent, so they run on `threads` threads (numba and NumPy's
-Generator release the GIL); the thread count never changes a number.
+still need, with NumPy's generator and algorithm compiled (`sim.engines.normals`: the same
+numbers, drawn about 2.5 times as fast). Blocks are independent, so they run on `threads`
+threads (numba releases the GIL); the thread count never changes a number.
 """
 
 from __future__ import annotations
@@ -102,9 +103,11 @@ class CompiledConditions:
         self.fast = [i for i, t in enumerate(tables) if t is not None]
         self.general = [i for i, t in enumerate(tables) if t is None]
         if self.fast:
-            from sim.engines import kernel  # numba: imported only when a condition runs here
+            # numba: imported only when a condition runs here
+            from sim.engines import kernel, normals
 
             self._kernel = kernel.advance_block
+            self._fill = normals.fill_standard_normal
             self._pack([tables[i] for i in self.fast], [self.rules[i] for i in self.fast])
 
     def _pack(self, tables: list[GoTable], rules: list[StepRule]) -> None:
@@ -200,7 +203,7 @@ class CompiledConditions:
         k0, k1 = 0, min(self.first_steps + MORE_STEPS, scenario.max_steps)
         while True:
             running = self._kernel(
-                normals.upto(k1), j0, k0, k1,
+                normals.upto(k1, self._fill), j0, k0, k1,
                 self.robot_x, self.reached,
                 t["kind"], t["commit"], t["tau"], t["stop_below"], t["go_above"],
                 t["error_index"], t["error_row"], t["errors"],

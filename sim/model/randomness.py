@@ -71,14 +71,23 @@ class BlockNormals:
         self.steps = 0  # steps drawn so far
         self._z: np.ndarray | None = None
 
-    def upto(self, steps: int) -> np.ndarray:
-        """The normals of steps [0, steps) at least, shape (>= steps, 2, TRIAL_BLOCK)."""
+    def upto(self, steps: int, fill=None) -> np.ndarray:
+        """The normals of steps [0, steps) at least, shape (>= steps, 2, TRIAL_BLOCK).
+
+        `fill(rng, out)`, when given, draws them in place of `rng.standard_normal(out=out)`:
+        it must give the same numbers and leave `rng` in the same state (the compiled
+        engine's `sim.engines.normals.fill_standard_normal`).
+        """
         if self.rng is None:
             raise RuntimeError("the normals of this block were released")
         if steps > self.steps:
             if self._z is None or steps > self._z.shape[0]:
                 self._z = _grown(self._z, self.steps, steps)
-            self.rng.standard_normal(out=self._z[self.steps : steps])
+            out = self._z[self.steps : steps]
+            if fill is None:
+                self.rng.standard_normal(out=out)
+            else:
+                fill(self.rng, out)
             self.steps = steps
         return self._z
 
