@@ -156,7 +156,11 @@ class CompiledConditions:
         )
 
     def __call__(self, draws: TrialDraws) -> list[TrialOutcomes]:
-        """Every trial of `draws` under every condition, in the order of `rules`."""
+        """Every trial of `draws` under every condition, in the order of `rules`.
+
+        Each block's normals are released once its trials have run: `draws` gives no
+        normals afterwards.
+        """
         out: list[TrialOutcomes | None] = [None] * len(self.rules)
         for i in self.general:
             out[i] = run_chunk(draws, self.rules[i], self.scenario)
@@ -233,6 +237,9 @@ class CompiledConditions:
             redo = run_subset(draws, trials, self.rules[self.fast[c]], scenario)
             for f, value in zip(fields, _fields(redo), strict=True):
                 f[c, trials] = value
+        # every condition is done with this block: its buffer serves the next one (fresh
+        # memory would cost a page fault per 4 KiB)
+        normals.release()
 
 
 def _outcome_arrays(conditions: int, n: int, max_steps: int):
