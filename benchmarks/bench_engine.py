@@ -9,8 +9,9 @@ conditions of `composim closedloop`'s defaults (7 rho x 4 interfaces), each time
 timing (its load and compile time are printed apart). Runs alternate between the two paths;
 each figure is the median of N. The compiled engine runs with 1 thread and with the
 default number (`COMPOSIM_THREADS`, else the CPUs); the time of drawing the normals alone
-(shared by every condition of a batch) is printed too, since it bounds (a). Every timed
-run is also checked trial by trial against the NumPy path.
+(shared by every condition of a batch), with NumPy and compiled (`sim.engines.normals`, the
+same numbers), is printed too, since it bounds (a). Every timed run is also checked trial
+by trial against the NumPy path.
 """
 
 from __future__ import annotations
@@ -47,11 +48,12 @@ def run(conditions, engine: str, threads: int):
     return run_batch(conditions, 30_000, engine=engine, **KW)
 
 
-def draws_only(steps: list[int]) -> None:
-    """Draw each block's normals up to the steps its trials needed (what any path draws)."""
+def draws_only(steps: list[int], fill=None) -> None:
+    """Draw each block's normals up to the steps its trials needed (what any path draws),
+    with NumPy's Generator or with `fill`."""
     draws = TrialDraws(KW["seed"], 0, 30_000, PAPER_SCENARIO)
     for block, needed in zip(draws.blocks, steps, strict=True):
-        block.upto(needed)
+        block.upto(needed, fill)
     draws.release()
 
 
@@ -71,11 +73,16 @@ def compare(label: str, conditions, repeat: int, threads: int) -> None:
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"\n{label}")
     for name, seconds in med.items():
-        print(f"  {name:<28s} {1e3 * seconds:8.1f} ms   {med['numpy'] / seconds:6.1f}x")
+        print(f"  {name:<36s} {1e3 * seconds:8.1f} ms   {med['numpy'] / seconds:6.1f}x")
     longest = np.max([o.steps for o in reference], axis=0)  # per trial, over conditions
     per_block = [int(longest[i : i + TRIAL_BLOCK].max()) for i in range(0, 30_000, TRIAL_BLOCK)]
-    seconds = statistics.median(timed(lambda: draws_only(per_block))[0] for _ in range(repeat))
-    print(f"  {'normals alone (1 thread)':<28s} {1e3 * seconds:8.1f} ms")
+    from sim.engines.normals import fill_standard_normal
+
+    for name, fill in (("NumPy", None), ("compiled", fill_standard_normal)):
+        seconds = statistics.median(
+            timed(lambda f=fill: draws_only(per_block, f))[0] for _ in range(repeat)
+        )
+        print(f"  {'normals alone, ' + name + ' (1 thread)':<36s} {1e3 * seconds:8.1f} ms")
 
 
 def main() -> None:
