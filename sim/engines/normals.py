@@ -39,6 +39,7 @@ _LOW32 = _U(0xFFFFFFFF)
 _MULT_HIGH, _MULT_LOW = _U(0x2360ED051FC65DA4), _U(0x4385DF649FCCF645)  # PCG64's multiplier
 _MASK52 = _U(0x000FFFFFFFFFFFFF)
 _TO_UNIT = 1.0 / 9007199254740992.0  # 2^-53
+_ALL64 = (1 << 64) - 1
 _SIGNATURE = "void(uint64[::1], float64[::1])"  # (state, out)
 
 
@@ -105,9 +106,6 @@ def _pcg64_state(bit_generator) -> np.ndarray:
     )
 
 
-_ALL64 = (1 << 64) - 1
-
-
 def _set_pcg64_state(bit_generator, words: np.ndarray) -> None:
     full = bit_generator.state
     full["state"]["state"] = (int(words[0]) << 64) | int(words[1])
@@ -118,7 +116,8 @@ def fill_standard_normal(rng: np.random.Generator, out: np.ndarray) -> None:
     """`rng.standard_normal(out=out)`, compiled when `rng` runs on PCG64 (C-contiguous
     float64 `out`): the same numbers, and `rng` left in the same state."""
     generator = rng.bit_generator
-    if not (COMPILED and type(generator) is np.random.PCG64 and out.flags.c_contiguous):
+    compiled = COMPILED and type(generator) is np.random.PCG64
+    if not (compiled and out.dtype == np.float64 and out.flags.c_contiguous):
         rng.standard_normal(out=out)
         return
     words = _pcg64_state(generator)

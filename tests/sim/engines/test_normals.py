@@ -84,3 +84,11 @@ def test_the_self_check_fails_when_one_number_differs(monkeypatch):
     assert normals._self_check()
     monkeypatch.setattr(normals, "_compiled_fill", off_by_one_ulp)
     assert not normals._self_check()
+
+
+def test_a_float32_target_is_refused_as_numpy_refuses_it():
+    ours, numpy_rng = _pair(8)
+    with pytest.raises(TypeError):
+        numpy_rng.standard_normal(out=np.empty(10, dtype=np.float32))
+    with pytest.raises(TypeError):
+        normals.fill_standard_normal(ours, np.empty(10, dtype=np.float32))
