@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -36,12 +36,8 @@ class TrialOutcomes:
     def columns(self, dt: float) -> dict[str, np.ndarray]:
         """The per-trial outcome columns of a trials table, in order (`OUTCOME_COLUMNS`)."""
         return {
-            "collided": self.collided,
-            "swept_collided": self.swept_collided,
-            "first_collision_step": self.first_collision_step,
-            "stop_steps": self.stop_steps,
-            "completion_time_s": self.completion_time_s(dt),
-            "timed_out": self.timed_out,
+            k: self.completion_time_s(dt) if k == "completion_time_s" else getattr(self, k)
+            for k in OUTCOME_COLUMNS
         }
 
     def __len__(self) -> int:
@@ -59,23 +55,10 @@ class TrialOutcomes:
         return all(np.array_equal(getattr(self, k), getattr(other, k)) for k in FIELDS)
 
 
-# The outcome columns of a per-trial table (trials.parquet, a sweep's parts), in order.
-OUTCOME_COLUMNS = (
-    "collided",
-    "swept_collided",
-    "first_collision_step",
-    "stop_steps",
-    "completion_time_s",
-    "timed_out",
-)
-FIELDS = (
-    "collided",
-    "swept_collided",
-    "first_collision_step",
-    "stop_steps",
-    "steps",
-    "timed_out",
-)
+FIELDS = tuple(f.name for f in fields(TrialOutcomes))
+# The outcome columns of a per-trial table (trials.parquet, a sweep's parts), in order: the
+# fields, with the steps given as the completion time.
+OUTCOME_COLUMNS = tuple("completion_time_s" if k == "steps" else k for k in FIELDS)
 
 
 @dataclass(frozen=True)
