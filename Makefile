@@ -5,15 +5,29 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint paper paper-check paper-quick screenshot bench clean
+.PHONY: install lock test lint paper paper-check paper-quick reference screenshot bench clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Every package at the exact version and hash of requirements.lock (the build backend too),
+# then composim itself, editable, with nothing more resolved.
+$(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements.lock
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check --quiet >/dev/null || $(BIN)/python -m pip check
 	@touch $(STAMP)
+
+# Resolve pyproject.toml's ranges (and the test extra) afresh into requirements.lock, with
+# every file's hash, in a throwaway environment; then run `make test paper-check`.
+LOCK_VENV := build/lock-venv
+lock:
+	rm -rf $(LOCK_VENV) && $(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install --quiet 'pip-tools==7.7.0'
+	$(LOCK_VENV)/bin/pip-compile --quiet --extra test --all-build-deps --allow-unsafe \
+	  --generate-hashes --strip-extras --no-emit-index-url --no-emit-find-links \
+	  --output-file requirements.lock pyproject.toml
+	rm -rf $(LOCK_VENV)
 
 lint: install
 	$(BIN)/ruff check .
@@ -29,12 +43,19 @@ test: lint
 paper: install
 	$(BIN)/composim paper --out runs/paper --force
 
-# The full run's results files, byte for byte, against the hashes pinned in runs/paper.sha256.
+# The full run's results files against the reference numbers in runs/reference/paper/:
+# byte-identical, or within the cross-machine tolerance (each number beyond it is named).
 paper-check: paper
-	cd runs/paper && sha256sum --check --quiet ../paper.sha256 && echo "paper results: identical to runs/paper.sha256"
+	$(BIN)/composim check runs/paper
 
 paper-quick: install
 	$(BIN)/composim paper --quick --out runs/paper-quick --force
+
+# After a change that moves numbers (say which and why in its commit): the full and quick
+# runs' results files become the reference, with the environment that made them.
+reference: paper paper-quick
+	$(BIN)/python -c "from sim.io.reference import write_reference as w; \
+	  w('runs/paper', 'runs/reference/paper'); w('runs/paper-quick', 'runs/reference/quick')"
 
 # The headless viewer needs a virtual screen and a CPU Vulkan driver (Debian packages).
 SCREENSHOT_DEBS := xvfb xauth mesa-vulkan-drivers libvulkan1 libxkbcommon-x11-0

@@ -32,6 +32,10 @@ def _command(name: str):
         from sim.cli.paper import cmd_paper
 
         return cmd_paper
+    if name == "check":
+        from sim.cli.check import cmd_check
+
+        return cmd_check
     if name == "sweep":
         from sim.cli.sweep import cmd_sweep
 
@@ -48,7 +52,14 @@ def build_parser():
     return build(DESCRIPTION, __version__)
 
 
-PATH_OPTIONS = {"out": "--out", "rrd": "--rrd", "example": "--example", "file": "FILE"}
+PATH_OPTIONS = {
+    "out": "--out",
+    "rrd": "--rrd",
+    "example": "--example",
+    "file": "FILE",
+    "run": "RUN",
+    "reference": "--reference",
+}
 
 
 def _check_paths(args) -> None:

@@ -137,6 +137,7 @@ def run_paper(
     workers: int = 2,
     log: StageLog | None = None,
     recordings: bool = True,
+    paper_figures: bool = True,
     extension_figures: bool = True,
 ) -> PaperRun:
     """Run the reproduction into the run directory `run`; the caller calls `run.finish()`.
@@ -156,7 +157,9 @@ def run_paper(
         if extension_figures:
             job = executor.submit(timed, render_extension_figures, results)
             figures.append(("extension figures", f"{EXTENSIONS_DIR}/", job))
-        figures.insert(0, ("figures", "", executor.submit(timed, render_paper_figures, results)))
+        if paper_figures:
+            job = executor.submit(timed, render_paper_figures, results)
+            figures.insert(0, ("figures", "", job))
         write_results(paper, run, log)
         if recordings:
             t0 = time.perf_counter()

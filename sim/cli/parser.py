@@ -54,8 +54,8 @@ def _experiments(sub) -> None:
     p.add_argument(
         "--view",
         action="store_true",
-        help="write the recording (to --rrd, or a temporary file) and open it in the Rerun "
-        "viewer, listening on 127.0.0.1 only",
+        help="open the recording in the Rerun viewer, listening on 127.0.0.1 only (the file "
+        "of --rrd; without --rrd the viewer reads it from its input and no file is kept)",
     )
 
 
@@ -68,6 +68,19 @@ def _paper(sub) -> None:
     p.add_argument("--seed", default=SEED.default, help=f"root seed (default {SEED.default})")
     p.add_argument(
         "--workers", default="2", help="worker processes; results do not depend on it (default 2)"
+    )
+
+
+def _check(sub) -> None:
+    p = sub.add_parser(
+        "check", help="compare a paper run's results files with the pinned reference numbers"
+    )
+    p.add_argument(
+        "run", nargs="?", default="runs/paper", help="run directory (default runs/paper)"
+    )
+    p.add_argument(
+        "--reference",
+        help="reference directory (default: runs/reference/paper, or .../quick for a quick run)",
     )
 
 
@@ -128,6 +141,7 @@ def build_parser(description: str, version: str) -> Parser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     _experiments(sub)
     _paper(sub)
+    _check(sub)
     _sweep(sub)
     _audit(sub)
     return parser

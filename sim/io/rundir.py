@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from sim.errors import UsageError
+from sim.io.environment import environment
 from sim.io.lock import LOCK, RunLock
 from sim.io.ownership import (
     MANIFEST,
@@ -277,6 +278,7 @@ class RunDirectory:
             "end_time": None,
             "timings_s": {},
             "files": {},
+            "environment": environment(),
         }
         self._write_manifest()
         self._creating = False  # the manifest is in: an interrupted run is one from now on
@@ -374,6 +376,7 @@ class RunDirectory:
     def finish(self) -> None:
         """Hash every file, mark the run complete, and give up the directory's lock."""
         self.manifest["files"] = {n: sha256(member_path(self.path, n)) for n in self.files}
+        self.manifest["environment"] = environment()  # every BLAS the run loaded, by now
         self.manifest["end_time"] = _now()
         self.manifest["status"] = "complete"
         self._write_manifest()

@@ -7,11 +7,12 @@ one worker and a perturbed copy of the paper's numbers serve most tests.
 from __future__ import annotations
 
 import copy
-import hashlib
 import importlib.util
 import io
 import json
 import math
+import os
+import platform
 import subprocess
 import sys
 from dataclasses import replace
@@ -26,6 +27,7 @@ from sim.cli.paper import StageLog, run_paper
 from sim.experiments.checks import empirical_calibration_spread
 from sim.experiments.openloop import openloop_details
 from sim.experiments.paper import PaperConfig
+from sim.io.reference import compare_run
 from sim.io.results import load_results
 from sim.io.rundir import RunDirectory
 from sim.report import Estimate, half_unit_of, verdict
@@ -489,13 +491,50 @@ def test_variance_response_at_ratio_one_is_the_oracle(quick_run):
 
 
 def test_quick_run_results_are_pinned(quick_run):
-    """The results files of `paper --quick` are byte-identical to the pinned hashes.
+    """The results files of `paper --quick` hold the pinned reference's numbers: byte for
+    byte in the reference's environment, within the cross-machine tolerance in any other.
 
-    A change that moves any number must say so and update tests/data/paper_quick.sha256
-    (and runs/paper.sha256, checked by `make paper-check` on the full run).
+    A change that moves any number must say so and write the reference anew
+    (`make reference`: runs/reference/quick and runs/reference/paper, which
+    `make paper-check` compares the full run with).
     """
     out, _ = quick_run
-    pinned = (ROOT / "tests" / "data" / "paper_quick.sha256").read_text().splitlines()
-    for line in pinned:
-        digest, name = line.split()
-        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
+    comparison = compare_run(out)
+    assert comparison.reference == ROOT / "runs" / "reference" / "quick"
+    assert comparison.environment is not None  # the manifest records it
+    assert comparison.holds, "\n".join(comparison.summary())
+    if comparison.same_environment:
+        assert comparison.identical, "\n".join(comparison.summary())
+
+
+OTHER_KERNEL = "Prescott"  # an OpenBLAS kernel every x86-64 CPU runs (SSE3)
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="x86-64 kernels")
+def test_quick_numbers_under_another_blas_kernel_are_within_tolerance(tmp_path):
+    """The quick run's numbers computed with another OpenBLAS kernel (another summation
+    order, as on another CPU) are within tolerance of the reference: a pin that only one
+    machine's kernel meets fails here, on any developer's machine."""
+    out = tmp_path / "quick"
+    code = (
+        "import sys; from pathlib import Path; from sim.cli.paper import run_paper; "
+        "from sim.experiments.paper import PaperConfig; from sim.io.rundir import RunDirectory; "
+        "run = RunDirectory(Path(sys.argv[1]), command='paper', "
+        "config=PaperConfig.protocol(quick=True).as_dict()); "
+        "run_paper(PaperConfig.protocol(quick=True), run, recordings=False, "
+        "paper_figures=False, extension_figures=False); run.finish()"
+    )
+    env = {**os.environ, "OPENBLAS_CORETYPE": OTHER_KERNEL}
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    comparison = compare_run(out)
+    kernels = {b["architecture"] for b in comparison.environment["blas"]}
+    assert kernels and kernels <= {"Katmai", "Prescott"}, kernels  # the kernel asked for ran
+    assert comparison.holds, "\n".join(comparison.summary())
