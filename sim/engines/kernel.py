@@ -12,7 +12,9 @@ UNDECIDED, to be run again from its start by the NumPy path.
 
 The kernel is compiled on first use for one signature and cached on disk next to this file
 (or in numba's user-wide cache directory); when no cache directory is writable it is
-compiled in memory, every time a process first needs it (a few seconds).
+compiled in memory, every time a process first needs it (a few seconds). A cache file that
+cannot be read is removed and the kernel compiled again, with one line on stderr
+(`sim.engines.jitcache`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from __future__ import annotations
 import math
 
 import numba
+
+from sim.engines import jitcache
 
 RUNNING, DONE, UNDECIDED = 0, 1, 2  # trial status
 _OPTIONS = dict(nogil=True, error_model="numpy")  # no Python checks on a float division
@@ -187,13 +191,10 @@ def _advance_block(
 
 
 def compile_cached(function, signature: str):
-    """`function` compiled by numba for `signature`, cached on disk when numba finds a
-    writable cache directory (else compiled in memory: numba then raises RuntimeError
-    "no locator available" when asked to cache)."""
-    try:
-        return numba.njit(signature, cache=True, **_OPTIONS)(function)
-    except RuntimeError:
-        return numba.njit(signature, **_OPTIONS)(function)
+    """`function` compiled by numba for `signature` with the kernel's options, cached on disk
+    when numba finds a writable cache directory, else compiled in memory; a cache that
+    cannot be read is rebuilt (`sim.engines.jitcache.compile_cached`)."""
+    return jitcache.compile_cached(function, signature, **_OPTIONS)
 
 
 advance_block = compile_cached(_advance_block, _SIGNATURE)

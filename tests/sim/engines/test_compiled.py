@@ -9,7 +9,12 @@ decision by decision, at its bounds and beyond.
 from __future__ import annotations
 
 import dataclasses
+import os
+import pickle
+import subprocess
+import sys
 
+import numba
 import numpy as np
 import pytest
 
@@ -262,21 +267,59 @@ def test_kernel_compiles_in_memory_without_a_cache_directory():
     assert compile_cached(namespace["twice"], "float64(float64)")(1.5) == 3.0
 
 
-def test_cold_first_run_compiles_and_agrees(tmp_path, cli, monkeypatch):
+NAMES = ("oracle", "conformal", "robust", "empirical")
+CLOSEDLOOP = ("closedloop", "--trials", "25000", "--rho=-0.9,0.9", "--interface", ",".join(NAMES))
+
+
+def composim(cache, *args, timeout=120):
+    """`composim ARGS` in a subprocess whose numba cache is `cache` (numba's first choice
+    when $NUMBA_CACHE_DIR is set): (exit status, stdout, stderr)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    command = [sys.executable, "-m", "sim.cli", *args]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def cold_run(tmp_path_factory):
+    """`composim closedloop --format json` on an empty numba cache, which it compiles the
+    kernel and the normals into (a few seconds): (cache, exit status, stdout, stderr)."""
+    cache = tmp_path_factory.mktemp("numba-cache")
+    return (cache, *composim(cache, *CLOSEDLOOP, "--format", "json"))
+
+
+def test_cold_first_run_compiles_and_agrees(cold_run):
     """With an empty numba cache, `composim closedloop` compiles the kernel (a few seconds,
     within the timeout) and gives the rows of the NumPy path."""
     import json
 
     from sim.experiments.closedloop import ClosedLoopConfig, closedloop_rows, run_closedloop
 
-    names = ("oracle", "conformal", "robust", "empirical")
-    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))  # numba's first choice when set
-    code, out, err = cli(
-        "closedloop", "--trials", "25000", "--rho=-0.9,0.9", "--interface", ",".join(names),
-        "--format", "json", timeout=120,
-    )  # fmt: skip
+    cache, code, out, err = cold_run
     assert code == 0, err
-    assert any(tmp_path.rglob("*.nbi")), "the kernel was not compiled into the empty cache"
-    config = ClosedLoopConfig(rho=(-0.9, 0.9), interfaces=names, trials=25000, engine="numpy")
+    assert any(cache.rglob("kernel._advance_block-*.nbi")), "the kernel was not compiled"
+    config = ClosedLoopConfig(rho=(-0.9, 0.9), interfaces=NAMES, trials=25000, engine="numpy")
     expected = json.loads(json.dumps(closedloop_rows(config, run_closedloop(config))))
     assert json.loads(out)["rows"] == expected
+
+
+def test_an_unreadable_cache_is_rebuilt_with_one_line_and_the_same_rows(cold_run):
+    """The kernel's index overwritten with junk and the normals' data file truncated: the
+    run says so in one line, rebuilds both and prints the cold run's rows byte for byte."""
+    cache, code, out, err = cold_run
+    assert code == 0, err
+    (index,) = cache.rglob("kernel._advance_block-*.nbi")
+    (data,) = cache.rglob("normals._fill-*.nbc")
+    index.write_bytes(b"junk" * 100)
+    data.write_bytes(data.read_bytes()[:100])
+    code, rebuilt, err_rebuilt = composim(cache, *CLOSEDLOOP, "--format", "json")
+    assert code == 0, err_rebuilt
+    assert rebuilt == out
+    assert "Traceback" not in err_rebuilt
+    said = [line for line in err_rebuilt.splitlines() if "cache" in line]
+    assert len(said) == 1 and said[0].startswith("composim: the compiled engine's cache")
+    assert said[0].endswith("was unreadable (UnpicklingError); rebuilt it")
+    assert len(err_rebuilt.splitlines()) == len(err.splitlines()) + 1
+    with open(index, "rb") as f:  # written again: it starts with numba's version
+        assert pickle.load(f) == numba.__version__
+    assert data.stat().st_size > 100
