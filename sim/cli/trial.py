@@ -1,11 +1,15 @@
 """`composim trial`: one trial by its index, step by step, as a table, JSON or a recording.
 
 With `--view` the recording is opened in the Rerun viewer, whose server listens on
-127.0.0.1 only; without a display the command says how to open the file instead.
+127.0.0.1 only: with `--rrd PATH` the file written there; without, the viewer reads the
+recording from its standard input, a temporary file that is removed as soon as the viewer
+holds it open, so that nothing is left behind. Without a display the command says how to
+open the recording instead (and, without `--rrd`, writes none).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shlex
 import subprocess
@@ -66,8 +70,6 @@ def cmd_trial(args) -> int:
     config = config_of(args, trial.OPTIONS, trial.config_from)
     rrd = rrd_path(args)
     view = getattr(args, "view", False)
-    if view and rrd is None:
-        rrd = Path(tempfile.mkdtemp(prefix="composim-trial-")) / f"trial{config.index}.rrd"
     replay = trial.replay_trial(config)
     document = trial_document(replay)
     if fmt == "json":
@@ -79,13 +81,19 @@ def cmd_trial(args) -> int:
 
         record_trial(rrd, replay)
         log(f"trial: recording written to {rrd}")
-    if view:
-        open_viewer(rrd)
+        if view:
+            open_viewer(rrd)
+    elif view:
+        view_unsaved(replay)
     return 0
 
 
-def viewer_command(path: Path) -> list[str]:
-    """The Rerun viewer on `path`, its server on loopback only, never a running viewer."""
+VIEWER_START_S = 1.5  # [s] a viewer still running this long after its start has its window
+
+
+def viewer_command(path: Path | str) -> list[str]:
+    """The Rerun viewer on `path` ("-": its standard input), its server on loopback only,
+    never a running viewer."""
     rerun = Path(sys.executable).with_name("rerun")
     program = str(rerun) if rerun.exists() else "rerun"
     return [program, "--bind", "127.0.0.1", "--new", str(path)]
@@ -98,22 +106,62 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def _how(path: Path | str) -> str:
+    return " ".join(shlex.quote(c) for c in viewer_command(path))
+
+
 def open_viewer(path: Path) -> None:
     """Start the viewer on the recording and return; without a display, say how instead."""
-    command = viewer_command(path)
-    how = " ".join(shlex.quote(c) for c in command)
+    how = _how(path)
     if not has_display():
         log(f"trial: no display to open the viewer on; open the recording with: {how}")
         return
+    _start_viewer(viewer_command(path), None, f"open the recording with: {how}")
+
+
+def view_unsaved(replay) -> None:
+    """`--view` without `--rrd`: the viewer reads the recording from its standard input.
+
+    The recording is written to a temporary file, which is opened as the viewer's input and
+    removed before the viewer starts: the viewer's descriptor keeps its data readable until
+    the viewer has read it (and closes it), and no file is left, whatever becomes of the
+    viewer. Without a display no recording is written: the line says how to keep one.
+    """
+    keep = f"to keep the recording, add --rrd PATH and open it with: {_how('PATH')}"
+    if not has_display():
+        log(f"trial: no display to open the viewer on; {keep}")
+        return
+    from viz.recordings.trial import record_trial
+
+    with tempfile.TemporaryDirectory(prefix="composim-trial-", ignore_cleanup_errors=True) as tmp:
+        path = Path(tmp) / f"trial{replay.index}.rrd"
+        record_trial(path, replay)
+        with open(path, "rb") as recording:
+            with contextlib.suppress(OSError):  # where an open file cannot be removed: below
+                path.unlink()
+            _start_viewer(viewer_command("-"), recording, keep)
+
+
+def _start_viewer(command: list[str], stdin, otherwise: str) -> None:
+    """Start the viewer, detached, reading `stdin` (None: nothing); if it cannot start, say
+    so and what to do `otherwise`."""
     try:
         process = subprocess.Popen(
             command,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL if stdin is None else stdin,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             start_new_session=True,  # the viewer outlives this command
         )
     except OSError as exc:
-        log(f"trial: cannot start the viewer ({exc.strerror}); open the recording with: {how}")
+        log(f"trial: cannot start the viewer ({exc.strerror}); {otherwise}")
         return
-    log(f"trial: viewer started (pid {process.pid}), listening on 127.0.0.1 only")
+    try:  # a viewer that cannot open its window (a DISPLAY with no X server) ends at once
+        status = process.wait(timeout=VIEWER_START_S)
+    except subprocess.TimeoutExpired:
+        status = None
+    if status is not None:
+        log(f"trial: the viewer ended at once (exit status {status}); {otherwise}")
+        return
+    source = "" if stdin is None else "; it reads the recording from its standard input"
+    log(f"trial: viewer started (pid {process.pid}), listening on 127.0.0.1 only{source}")
