@@ -20,6 +20,7 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor
 WATCH_INTERVAL_S = 1.0  # [s] how often a worker checks that its driver is alive
 PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal sent to this process when its parent ends
 PR_GET_PDEATHSIG = 2  # prctl(2) option: read it back
+STOP_WAIT_S = 0.5  # [s] at most that end_descendants waits for the processes it stops
 
 
 class Inline(Executor):
@@ -154,12 +155,21 @@ def end_descendants() -> None:
     in between (a forkserver forking a worker the driver asked for an instant before), and
     orphans of a killed process cannot escape the search. multiprocessing's resource tracker
     is spared: it removes the named semaphores that this process leaves behind.
+
+    Why each search waits until the processes signalled are stopped: SIGSTOP takes effect
+    only when a process next returns to user mode, so one inside fork() (a forkserver
+    copying its large address space for a Dask worker) completes it first. Searched again
+    at once, its new child could still be missing; killed with its parent, that child was
+    orphaned, escaped every later search and, once this process had removed the named
+    semaphores of the worker's queues, printed a `SemLock._rebuild` FileNotFoundError
+    traceback on the user's stderr.
     """
     spared = set()
     tracker = sys.modules.get("multiprocessing.resource_tracker")
     if tracker is not None and getattr(tracker._resource_tracker, "_pid", None):
         spared.add(tracker._resource_tracker._pid)
     stopped: set[int] = set()
+    deadline = time.monotonic() + STOP_WAIT_S
     for _ in range(8):  # until a search finds nothing new (stopped processes cannot fork)
         found = _descendants(os.getpid()) - spared - stopped
         if not found:
@@ -167,10 +177,37 @@ def end_descendants() -> None:
         for pid in found:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGSTOP)
+        _wait_stopped(found, deadline)  # a fork() under way ends first (see above)
         stopped |= found
     for pid in stopped:
         with contextlib.suppress(OSError):
             os.kill(pid, signal.SIGKILL)
+
+
+def _wait_stopped(pids: set[int], deadline: float) -> None:
+    """Wait (until `deadline`) until every thread of `pids` is stopped, a zombie or gone
+    (Linux: from /proc; elsewhere there is nothing to read, and no wait)."""
+    waiting = set(pids) if os.path.isdir("/proc/self") else set()
+    while waiting and time.monotonic() < deadline:
+        waiting = {pid for pid in waiting if not _is_stopped(pid)}
+        if waiting:
+            time.sleep(0.001)
+
+
+def _is_stopped(pid: int) -> bool:
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:  # gone
+        return True
+    for task in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{task}/stat", "rb") as f:
+                state = f.read().rsplit(b")", 1)[1].split()[0]
+        except (OSError, IndexError):  # this thread is gone
+            continue
+        if state not in (b"T", b"t", b"Z", b"X"):
+            return False
+    return True
 
 
 def _descendants(pid: int) -> set[int]:
