@@ -215,6 +215,7 @@ def _interrupted_run(d: Path) -> Path:
     run = RunDirectory(out, command="closedloop", config={"seed": 1})
     run.write_text("summary.csv", "a\n1\n")
     run.file("recordings/x.rrd")  # listed, never written
+    run.file("trials.parquet")  # listed before its write, which was cut short:
     (out / ".trials.parquet.abcd1234.part").write_bytes(b"half")
     run.lock.release(remove=False)
     (out / LOCK).write_text("999999999\n")
@@ -231,7 +232,7 @@ def _killed_sweep(d: Path) -> Path:
     manifest["status"] = "incomplete"
     (d / "run" / "manifest.json").write_text(json.dumps(manifest))
     (d / "run" / "results.csv").unlink()
-    (d / "run" / "tasks" / ".00003.json.wxyz.part").write_bytes(b"{")
+    (d / "run" / "tasks" / ".00003.json.0123wxyz.part").write_bytes(b"{")
     return d / "run"
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -50,25 +52,69 @@ def example_log_text(seed: int = DEFAULT_SEED) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_example_log(path: Path, seed: int = DEFAULT_SEED, force: bool = False) -> Path:
-    """Write `example_log_text(seed)` to `path` atomically.
+# The seed an example log was written with, kept beside its bytes (an extended attribute,
+# where the file system has them) so that --force can regenerate those bytes to compare.
+SEED_ATTRIBUTE = "user.composim.example-seed"
+EXAMPLE_MAX_BYTES = 4 << 20  # an example log has about 0.5 MB [bytes]
 
-    An existing file is replaced only with `force` and only if it is an example log (its
-    header) or empty; never a link, a directory, a device or a FIFO.
+
+def recorded_seed(path: Path) -> int | None:
+    """The seed recorded with an example log composim wrote at `path`, else None."""
+    try:
+        value = os.getxattr(path, SEED_ATTRIBUTE, follow_symlinks=False)
+    except (OSError, AttributeError):  # no attribute, none on this file system, no xattrs
+        return None
+    text = value.decode("ascii", "replace")
+    return int(text) if text.isdigit() and len(text) <= 19 else None
+
+
+def is_example_log(path: Path, seeds: tuple[int, ...] = (DEFAULT_SEED,)) -> bool:
+    """Whether `path` holds, byte for byte, the example log composim writes for the seed
+    recorded with it or one of `seeds`. A log of the example's columns that is not
+    exactly one of those (a user's own, or an example edited since) is not composim's."""
+    from sim.io.ownership import read_regular
+
+    data = read_regular(path, EXAMPLE_MAX_BYTES)
+    if data is None or not data.startswith((EXAMPLE_HEADER + "\n").encode("ascii")):
+        return False
+    recorded = recorded_seed(path)
+    candidates = dict.fromkeys(([recorded] if recorded is not None else []) + list(seeds))
+    return any(data == example_log_text(seed).encode("ascii") for seed in candidates)
+
+
+def write_example_log(path: Path, seed: int = DEFAULT_SEED, force: bool = False) -> Path:
+    """Write `example_log_text(seed)` to `path` atomically, its seed recorded with it.
+
+    An existing file is replaced only with `force` and only if it is empty or composim's
+    example log, byte for byte (`is_example_log`: for the seed recorded with it, this
+    `seed` or the default one); never a link, a directory, a device or a FIFO. A path the
+    system cannot write is refused in one line before anything is written.
 
     Raises:
         UsageError: one line; `path` is left as it was.
     """
     from sim.io.ownership import check_output_file
-    from sim.io.rundir import atomic_write_text
+    from sim.io.rundir import replacing
 
     path = Path(path)
-    signature = (EXAMPLE_HEADER + "\n").encode("ascii")
+    seeds = f"seed {seed}" + (f" or {DEFAULT_SEED} (the default)" if seed != DEFAULT_SEED else "")
     check_output_file(
-        path, force=force, what="example log", option="--example", signature=signature
+        path,
+        force=force,
+        what="example log",
+        option="--example",
+        ours=lambda p: is_example_log(p, (seed, DEFAULT_SEED)),
+        unlike=f"not, byte for byte, the example log of the seed recorded with it or of {seeds}",
     )
+    data = example_log_text(seed).encode("ascii")
     try:
-        atomic_write_text(path, example_log_text(seed))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with replacing(path) as (fd, _), os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            with contextlib.suppress(OSError):  # a file system without them: no record
+                os.setxattr(f.fileno(), SEED_ATTRIBUTE, str(seed).encode("ascii"))
+            os.fsync(f.fileno())
     except UsageError:
         raise
     except OSError as exc:

@@ -23,10 +23,8 @@ def cmd_audit(args) -> int:
         path = audit.write_example_log(
             Path(args.example), seed=SEED.read(args.seed), force=args.force
         )
-        log(
-            f"audit: wrote the example log {path}; audit it with:\n"
-            f"  composim audit {path} --sigmas sigma_p,sigma_v --group-by regime"
-        )
+        log(f"audit: wrote the example log {path}; audit it with:")
+        log(f"  composim audit {path} --sigmas sigma_p,sigma_v --group-by regime")
         return 0
     if args.file is None:
         raise UsageError("audit needs FILE, a residual log (or --example PATH to write one)")

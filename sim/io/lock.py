@@ -119,8 +119,10 @@ class RunLock:
             raise UsageError(f"{option}: '{self.directory}': cannot take its lock")
         self.fd = fd
         _HELD[fd] = self
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        # the pid only names the holder in messages: on a full disk the lock holds without it
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
 
     def _open(self, option: str) -> int:
         flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC

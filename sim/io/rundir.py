@@ -26,6 +26,7 @@ from sim.io.environment import environment
 from sim.io.lock import LOCK, RunLock
 from sim.io.ownership import (
     MANIFEST,
+    PATH_MAX,
     check_regular_target,
     plan_replacement,
     read_manifest,
@@ -34,6 +35,9 @@ from sim.io.ownership import (
 
 # Errors of the place written to, not of composim: reported in one line naming the file.
 FULL_OR_READ_ONLY = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
+# The longest path composim writes below a run directory, a temporary name's included: a
+# recorded collision, recordings/collision_rho+0.9_alpha0.05_trial00123.rrd, is 52 [bytes]
+MEMBER_DEPTH = 160
 
 
 class OutputError(UsageError):
@@ -209,10 +213,38 @@ def member_path(root: Path, name: str) -> Path:
     return path
 
 
-def check_new_output(path: Path, force: bool, what: str = "run directory") -> None:
-    """Refuse to overwrite an existing output (a dangling link included) unless --force."""
-    if os.path.lexists(path) and not force:
-        raise UsageError(f"{what} '{path}' already exists (use --force to replace it)")
+def check_new_output(
+    path: Path,
+    force: bool,
+    what: str = "run directory",
+    option: str = "--out",
+    hint: str = "use --force to replace it",
+) -> None:
+    """Refuse to overwrite an existing output (a dangling link included) unless --force.
+
+    What --force would not replace either (a link, a file, someone else's directory, the
+    working directory) is refused with that reason first, not sent to --force.
+    """
+    if os.path.lexists(path):
+        plan_replacement(path, option, check_hashes=False)
+        if not force:
+            raise UsageError(f"{what} '{path}' already exists ({hint})")
+
+
+def check_run_path(path: Path, option: str = "--out") -> None:
+    """Refuse a run directory whose files' paths would be too long for the system.
+
+    Raises:
+        UsageError: one line, before anything is made.
+    """
+    length = len(os.fsencode(os.fspath(path)))
+    if length + MEMBER_DEPTH >= PATH_MAX:
+        raise UsageError(
+            f"{option} '{path}': cannot create the directory "
+            f"({os.strerror(errno.ENAMETOOLONG)}: its path has {length} bytes, composim "
+            f"writes files up to {MEMBER_DEPTH} bytes below it, and a path has at most "
+            f"{PATH_MAX - 1})"
+        )
 
 
 def lock_existing_run(path: Path, option: str = "--resume") -> RunLock:
@@ -299,6 +331,7 @@ class RunDirectory:
     def _claim(self, force: bool, option: str) -> RunLock:
         """Create the directory, or empty an existing one of composim's; lock it either way."""
         path = self.path
+        check_run_path(path, option)
         if not os.path.lexists(path):
             self._creating = True  # before mkdir: a signal may land the moment it returns
             try:
@@ -311,12 +344,12 @@ class RunDirectory:
                         f"{option} '{path}': cannot create the directory ({exc.strerror})"
                     ) from None
                 # made by someone else this instant: handled as an existing directory
-        check_new_output(path, force)
-        plan_replacement(path, option, check_hashes=False)  # before a lock file goes in it
+        check_new_output(path, force, option=option)  # checked before a lock file goes in
         lock = RunLock(path, option)
         try:
-            # checked again under the lock: what is there now is what gets removed
-            remove(path, plan_replacement(path, option), keep=(LOCK,))
+            # checked again under the lock: what is there now is what gets removed, all
+            # of it or (refused by the system somewhere) none of it
+            remove(path, plan_replacement(path, option), keep=(LOCK,), option=option)
         except BaseException:
             lock.release()
             raise

@@ -285,20 +285,21 @@ def test_rrd_into_a_missing_directory_creates_it(cli, tmp_path):
 def test_rrd_to_an_existing_file_needs_force(cli_here, tmp_path):
     path = tmp_path / "trial.rrd"
     path.write_bytes(b"precious")
-    status, out, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path))
-    assert status == 2
-    assert err.strip().splitlines() == [
-        f"composim: error: recording '{path}' already exists (use --force to replace it)"
-    ]
-    assert out == ""
-    assert path.read_bytes() == b"precious"
-    # --force replaces only a recording: a file of other bytes stays, even with --force
-    status, _, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path), "--force")
-    assert status == 2 and "not a file composim wrote" in err, err
-    assert path.read_bytes() == b"precious"
+    # --force replaces only a recording: a file of other bytes stays, even with --force,
+    # and the message says so at once (it never sends the user to a --force that refuses)
+    for force in ([], ["--force"]):
+        status, out, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path), *force)
+        assert status == 2 and err.count("\n") == 1, err
+        assert "not a file composim wrote" in err and "use --force" not in err, err
+        assert out == ""
+        assert path.read_bytes() == b"precious"
     path.unlink()
     status, _, err = cli_here("trial", "--interface", "independence", "--rrd", str(path))
     assert status == 0, err
+    status, _, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path))
+    assert err.strip().splitlines() == [
+        f"composim: error: recording '{path}' already exists (use --force to replace it)"
+    ]
     status, _, err = cli_here("trial", "--interface", "oracle", "--rrd", str(path), "--force")
     assert status == 0, err
     assert "/risk/oracle" in RecordingData(path).entities
