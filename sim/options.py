@@ -9,6 +9,7 @@ one line naming the option (`UsageError`).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -29,16 +30,103 @@ def _number(option: str, text: str, kind=float):
     return value
 
 
-def _check_range(option, value, lo, hi, lo_open, hi_open, text):
-    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (
-        hi is not None and (value >= hi if hi_open else value > hi)
+def _bound(x) -> str:
+    """A range bound as a message shows it: `g` (1e+09) where that is its exact value,
+    else every digit (2**63 - 1 is 9223372036854775807, not 9.22337e+18)."""
+    short = f"{x:g}"
+    if float(short) == x:
+        return short
+    return str(x) if isinstance(x, int) else repr(float(x))
+
+
+def valid_range(lo=None, hi=None, lo_open=False, hi_open=False) -> str:
+    """A range as messages show it: ``[0, 1)``, ``(0, inf)``."""
+    left = "(" if lo_open or lo is None else "["  # an infinite end is never in the range
+    right = ")" if hi_open or hi is None else "]"
+    lo_s = "-inf" if lo is None else _bound(lo)
+    hi_s = "inf" if hi is None else _bound(hi)
+    return f"{left}{lo_s}, {hi_s}{right}"
+
+
+def in_range(value, lo=None, hi=None, lo_open=False, hi_open=False) -> bool:
+    return not (
+        (lo is not None and (value <= lo if lo_open else value < lo))
+        or (hi is not None and (value >= hi if hi_open else value > hi))
     )
-    if bad:
-        left = "(" if lo_open else "["
-        right = ")" if hi_open else "]"
-        lo_s = "-inf" if lo is None else f"{lo:g}"
-        hi_s = "inf" if hi is None else f"{hi:g}"
-        raise UsageError(f"{option}: {text} is outside the valid range {left}{lo_s}, {hi_s}{right}")
+
+
+def _check_range(option, value, lo, hi, lo_open, hi_open, text):
+    if not in_range(value, lo, hi, lo_open, hi_open):
+        shown = valid_range(lo, hi, lo_open, hi_open)
+        raise UsageError(f"{option}: {text} is outside the valid range {shown}")
+
+
+def check_value(
+    where: str, value, *, kind=float, lo=None, hi=None, lo_open=False, hi_open=False, why=""
+):
+    """Refuse a field of a config made in Python that the options would refuse.
+
+    Raises:
+        ValueError: naming `where` (``CrossingScenario.dt``) and the valid range: a value
+            that is not a finite number (an integer for `kind` int) or outside the range
+            (`why` says where a bound comes from).
+    """
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ValueError(f"{where}: {value!r} is not an integer")
+    elif isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{where}: {value!r} is not a finite number")
+    if not in_range(value, lo, hi, lo_open, hi_open):
+        shown = valid_range(lo, hi, lo_open, hi_open)
+        raise ValueError(f"{where}: {value!r} is outside the valid range {shown}{why}")
+
+
+def check_fields(config, table: Sequence[Option]) -> None:
+    """Check every numeric field of `config` that an option of `table` sets against that
+    option's kind and range (each value of a list), as the command line checks its text.
+
+    A config is made per grid point of a sweep, so plain ints and floats in range pass on
+    a fast path; anything else goes through `check_value`, which names what is wrong.
+
+    Raises:
+        ValueError: naming the config's class, the field and its valid range.
+    """
+    for attribute, many, kind, lo, hi, lo_open, hi_open in _field_checks(table):
+        value = getattr(config, attribute)
+        if many:
+            if not isinstance(value, tuple | list) or not value:
+                where = f"{type(config).__name__}.{attribute}"
+                raise ValueError(f"{where}: expected a non-empty tuple, got {value!r}")
+            values = value
+        else:
+            values = (value,)
+        for v in values:
+            t = type(v)
+            ok = (t is int or (t is float and kind is float and v - v == 0.0)) and (
+                (lo is None or (v > lo if lo_open else v >= lo))
+                and (hi is None or (v < hi if hi_open else v <= hi))
+            )
+            if not ok:
+                where = f"{type(config).__name__}.{attribute}"
+                rng = dict(lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+                check_value(where, v, kind=kind, **rng)
+
+
+_FIELD_CHECKS: dict[int, tuple] = {}
+
+
+def _field_checks(table: Sequence[Option]) -> tuple:
+    """(attribute, many, kind, lo, hi, lo_open, hi_open) of each numeric plain field."""
+    key = id(table)
+    cached = _FIELD_CHECKS.get(key)
+    if cached is None or cached[0] is not table:
+        checks = tuple(
+            (o.attribute, o.many, o.kind, o.lo, o.hi, o.lo_open, o.hi_open)
+            for o in table
+            if o.kind is not str and not o.levels and "." not in o.attribute
+        )
+        cached = _FIELD_CHECKS[key] = (table, checks)
+    return cached[1]
 
 
 def number(option, text, *, lo=None, hi=None, lo_open=False, hi_open=False, kind=float):

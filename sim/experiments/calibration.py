@@ -20,7 +20,7 @@ from estimators.composition import composed_error, covariance_sum_variance
 from estimators.interfaces import sample_covariance
 from sim.experiments import parameters as p
 from sim.model.randomness import Stream, generator
-from sim.options import Option, config_fields
+from sim.options import Option, check_fields, check_value, config_fields
 from sim.stats import metrics
 
 QUANTILES = ("0.05", "0.5", "0.95")
@@ -72,6 +72,15 @@ class CalibrationStudyConfig(p.ErrorModel):
     seed: int = _DEFAULT["seed"]
     marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
     dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
+
+    def __post_init__(self) -> None:
+        """Refuse a value the options would refuse (ValueError naming the field and its
+        valid range): a config made in Python is checked as the command line's is."""
+        check_fields(self, OPTIONS)
+        level = self.level
+        check_value(
+            "CalibrationStudyConfig.level", level, lo=0.0, hi=1.0, lo_open=True, hi_open=True
+        )
 
 
 def config_from(values: dict) -> CalibrationStudyConfig:

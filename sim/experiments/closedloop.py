@@ -14,7 +14,7 @@ from sim.model.deployment import Condition
 from sim.model.outcomes import OUTCOME_COLUMNS, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
-from sim.options import Option, config_fields
+from sim.options import Option, check_fields, config_fields
 from sim.stats import metrics
 from sim.stats.paired import mcnemar_exact, paired_bootstrap_ci
 
@@ -75,6 +75,13 @@ class ClosedLoopConfig(p.ClosedLoopModel):
     marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
     dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
     temporal_phi: float = _DEFAULT["temporal_phi"]  # AR(1) coefficient across steps
+
+    def __post_init__(self) -> None:
+        """Refuse a value the options would refuse (ValueError naming the field and its
+        valid range): a config made in Python is checked as the command line's is."""
+        check_fields(self, OPTIONS)
+        if not isinstance(self.scenario, CrossingScenario):
+            raise ValueError(f"ClosedLoopConfig.scenario: {self.scenario!r} is not a scenario")
 
     def conditions(self) -> list[Condition]:
         """rho-major, then interface, then alpha."""

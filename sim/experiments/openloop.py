@@ -18,7 +18,7 @@ from estimators.predictions import GaussianPrediction
 from sim.experiments import parameters as p
 from sim.model.deployment import deploy_interface
 from sim.model.randomness import Stream, generator
-from sim.options import Option, config_fields
+from sim.options import Option, check_fields, check_value, config_fields
 from sim.stats import metrics
 
 OPTIONS: tuple[Option, ...] = (
@@ -69,8 +69,17 @@ class OpenLoopConfig(p.ErrorModel):
     component_level: float = 0.95
 
     def __post_init__(self) -> None:
+        """A single horizon becomes a tuple; then a value the options would refuse is
+        refused (ValueError naming the field and its valid range)."""
         if isinstance(self.horizon, int | float):
             object.__setattr__(self, "horizon", (float(self.horizon),))
+        check_fields(self, OPTIONS)
+        check_value("OpenLoopConfig.query_half_range", self.query_half_range, lo=0.0, lo_open=True)
+        check_value("OpenLoopConfig.ece_bins", self.ece_bins, kind=int, lo=1)
+        level = self.component_level
+        check_value(
+            "OpenLoopConfig.component_level", level, lo=0.0, hi=1.0, lo_open=True, hi_open=True
+        )
 
 
 def config_from(values: dict) -> OpenLoopConfig:

@@ -18,7 +18,7 @@ from estimators.interfaces import (
 from estimators.laws import make_error_law
 from sim.errors import UsageError
 from sim.model.randomness import DEFAULT_SEED
-from sim.model.scenario import PAPER_SCENARIO
+from sim.model.scenario import MAX_STEPS, PAPER_SCENARIO
 from sim.options import Option
 
 PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
@@ -30,7 +30,6 @@ MAX_N_CAL = 10**8  # calibration samples
 SIGMA_RANGE = (1e-12, 1e12)  # error standard deviations [m, m/s]
 MAX_HORIZON = 1e6  # |h| [s]
 MAX_RADIUS = 1e12  # conflict radius [m]
-MAX_STEPS = 100_000  # steps before a timeout [steps]
 
 
 def _marginal_name(text: str) -> str:

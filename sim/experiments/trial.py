@@ -21,7 +21,7 @@ from sim.model.deployment import Condition
 from sim.model.outcomes import TrialOutcomes
 from sim.model.randomness import TrialDraws
 from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
-from sim.options import Option, config_fields
+from sim.options import Option, check_fields, check_value, config_fields
 
 OPTIONS: tuple[Option, ...] = (
     p.RHO.with_default("0.9", "error correlation"),
@@ -40,6 +40,8 @@ OPTIONS: tuple[Option, ...] = (
     p.TEMPORAL_PHI,
 )
 _DEFAULT = {o.key: o.value for o in OPTIONS}
+# the fields of TrialConfig as `check_fields` checks them (one rho; max_steps a field)
+_FIELDS = tuple(replace(o, many=False) if o.key == "rho" else o for o in OPTIONS)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,16 @@ class TrialConfig(p.ClosedLoopModel):
     marginals: str = _DEFAULT["marginals"]
     dependence: str = _DEFAULT["dependence"]
     temporal_phi: float = _DEFAULT["temporal_phi"]
+
+    def __post_init__(self) -> None:
+        """Refuse a value the options would refuse (ValueError naming the field and its
+        valid range): a config made in Python is checked as the command line's is."""
+        check_fields(self, _FIELDS)
+        check_value(
+            "TrialConfig.index", self.index, kind=int, lo=0, hi=self.trials, hi_open=True,
+            why=" (the batch's trials)",
+        )  # fmt: skip
+        self.scenario  # noqa: B018 (a max_steps the scenario refuses, refused now)
 
     @property
     def scenario(self) -> CrossingScenario:

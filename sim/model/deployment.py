@@ -8,15 +8,27 @@ import numpy as np
 
 from estimators import Evidence, Interface, MarginalReport, make_interface
 from sim.model.randomness import calibration_normals
+from sim.options import check_value
 
 
 @dataclass(frozen=True)
 class Condition:
-    """One closed-loop condition: the error correlation, the interface and the threshold."""
+    """One closed-loop condition: the error correlation, the interface and the threshold.
+
+    Raises:
+        ValueError: rho outside [-1, 1], alpha outside (0, 1), or an interface that is not
+            a name.
+    """
 
     rho: float
     interface: str
     alpha: float
+
+    def __post_init__(self) -> None:
+        check_value("Condition.rho", self.rho, lo=-1.0, hi=1.0)
+        check_value("Condition.alpha", self.alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+        if not isinstance(self.interface, str):
+            raise ValueError(f"Condition.interface: {self.interface!r} is not a name")
 
 
 def calibration_errors(law, seed: int, n_cal: int) -> np.ndarray:

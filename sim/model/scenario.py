@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from sim.options import check_value
+
+MAX_STEPS = 100_000  # steps before a timeout, at most [steps] (also the option's bound)
 
 
 @dataclass(frozen=True)
@@ -13,6 +18,11 @@ class CrossingScenario:
 
     The robot drives along +x on y = 0, the obstacle along +y on x = 0. A collision is a
     relative position within `collision_half_width` on both axes.
+
+    Raises:
+        ValueError: at construction, a field that is not a finite number (max_steps: an
+            integer) or outside its valid range, naming the field and the range: a positive
+            speed, dt and box; a goal ahead of the start; obstacle ranges with min <= max.
     """
 
     robot_start_x: float = -3.0  # [m]
@@ -27,6 +37,29 @@ class CrossingScenario:
     obstacle_speed_max: float = 1.0  # [m/s]
     max_steps: int = 150  # steps before a timeout [steps]
     goal_tolerance: float = 1e-9  # the goal counts as reached within this [m]
+
+    def __post_init__(self) -> None:
+        def check(name: str, **rng) -> None:
+            check_value(f"CrossingScenario.{name}", getattr(self, name), **rng)
+
+        positive = dict(lo=0.0, lo_open=True)
+        for name in ("robot_start_x", "goal_x", "commit_x", "obstacle_y_min"):
+            check(name)
+        check("goal_tolerance", lo=0.0)
+        # the robot starts short of the goal (by more than the tolerance)
+        start = self.robot_start_x + self.goal_tolerance
+        check("goal_x", lo=start, lo_open=True, why=" (beyond robot_start_x + goal_tolerance)")
+        for name in ("speed", "dt", "collision_half_width"):
+            check(name, **positive)
+        check("obstacle_y_max", lo=self.obstacle_y_min, why=" (from obstacle_y_min)")
+        check("obstacle_speed_min", lo=0.0)
+        check("obstacle_speed_max", lo=self.obstacle_speed_min, why=" (from obstacle_speed_min)")
+        check("max_steps", kind=int, lo=1, hi=MAX_STEPS)
+        if not math.isfinite(self.speed * self.dt):
+            raise ValueError(
+                f"CrossingScenario.speed * dt: {self.speed!r} * {self.dt!r} is not a finite "
+                "step length"
+            )
 
     @property
     def step_length(self) -> float:

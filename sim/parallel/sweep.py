@@ -157,10 +157,12 @@ class RunPlan:
     manifest: dict | None = None
     force: bool = False
 
-    def open(self, sweep: Sweep) -> RunDirectory:
-        """Create the run directory, or mark the resumed one incomplete again."""
+    def open(self, sweep: Sweep, tasks: int) -> RunDirectory:
+        """Create the run directory, or mark the resumed one incomplete again; `tasks` is
+        the number of its tasks, recorded so that --force knows their files."""
         if self.manifest is not None:
             run = _ResumedDirectory(self.out, self.manifest)
+            run.manifest["sweep"].setdefault("tasks", tasks)
             run.manifest["status"] = "incomplete"
             run.manifest["end_time"] = None
             run.manifest.setdefault("resumed", []).append({"argv": sys.argv[1:], "time": _now()})
@@ -178,6 +180,7 @@ class RunPlan:
             "points": len(sweep.points),
             "chunk_trials": self.chunk_trials,
             "trial_parts": self.trial_parts,
+            "tasks": tasks,
         }
         run._write_manifest()
         return run
@@ -203,15 +206,35 @@ def check_run(
     out = Path(out)
     if resume and force:
         raise UsageError("--resume and --force exclude each other")
-    if out.exists() and not force:
+    if resume and not out.exists():
+        raise UsageError(_nothing_to_resume(out))
+    if os.path.lexists(out) and not force:
         if not resume:
-            raise UsageError(
-                f"run directory '{out}' already exists "
-                "(use --resume to continue it or --force to replace it)"
-            )
+            from sim.io.rundir import check_new_output
+
+            # what --force would not replace either is refused with its reason
+            hint = "use --resume to continue it or --force to replace it"
+            check_new_output(out, False, hint=hint)
         return _check_resume(sweep, out, chunk_trials, no_trials)
     chunk = DEFAULT_CHUNK_TRIALS if chunk_trials is None else chunk_trials
     return RunPlan(out, chunk, not no_trials, force=force)
+
+
+def _nothing_to_resume(out: Path) -> str:
+    """Why --resume has no run at `out` (a path that does not lead to a directory)."""
+    try:
+        os.stat(out)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return f"--resume: '{out}' is a symbolic link loop; nothing to resume"
+        if exc.errno == errno.ENOENT and os.path.islink(out):
+            return f"--resume: '{out}' is a symbolic link to nothing; nothing to resume"
+        if exc.errno not in (errno.ENOENT, errno.ENOTDIR):
+            return f"--resume: '{out}': cannot read it ({exc.strerror or exc})"
+    return (
+        f"--resume: run directory '{out}' does not exist; nothing to resume "
+        "(run without --resume to start the sweep)"
+    )
 
 
 def _check_resume(sweep: Sweep, out: Path, chunk_trials: int | None, no_trials: bool) -> RunPlan:
@@ -351,12 +374,20 @@ def _finished_records(
 def remove_partial_writes(path: Path) -> None:
     """Remove the temporary files of writes cut short in a sweep's run directory: any in
     `tasks/` and `trials/`, and those of the files the run writes at its top (atomic writes
-    name them `.<name>.<random>.part`). A link among them is removed, never followed."""
-    own = tuple(f".{name}." for name in (MANIFEST, *WRITTEN))
-    for folder, prefixes in (("tasks", (".",)), ("trials", (".",)), ("", own)):
+    name them `.<name>.XXXXXXXX.part`): only those names, never another file ending in
+    `.part`. A link among them is removed, never followed."""
+    from sim.io.ownership import TASK_RECORD, TRIAL_PART, temporary_target
+
+    own = {MANIFEST, *WRITTEN}
+    for folder, ours in (
+        ("tasks", TASK_RECORD.fullmatch),
+        ("trials", TRIAL_PART.fullmatch),
+        ("", own.__contains__),
+    ):
         with contextlib.suppress(FileNotFoundError, NotADirectoryError):
             for entry in os.scandir(path / folder):
-                if entry.name.startswith(prefixes) and entry.name.endswith(".part"):
+                name = temporary_target(entry.name)
+                if name is not None and ours(name):
                     with contextlib.suppress(OSError):
                         os.unlink(entry.path)
 
@@ -435,8 +466,8 @@ def run_sweep(
 
 
 def _run(sweep, plan: RunPlan, executor, client, log, t0) -> SweepOutcome:
-    run = plan.open(sweep)
     tasks = plan_tasks(sweep, plan.chunk_trials, with_trials=plan.trial_parts)
+    run = plan.open(sweep, len(tasks))
     finished = [0]  # tasks finished, for the note of a run cut short
     try:
         rows, reused = _run_tasks(sweep, run, plan, tasks, executor, client, log, finished)
@@ -463,6 +494,8 @@ def _run_tasks(sweep, run, plan, tasks, executor, client, log, finished) -> tupl
         if task.task_id in done:
             records[task.point].append(done[task.task_id])
     todo = [t for t in tasks if t.task_id not in done]
+    for note in sweep.notes:  # what the file leaves to defaults, once all input is checked
+        log(note)
     log(
         f"sweep: {len(sweep.points)} grid points, {len(tasks)} tasks"
         + (f" ({len(done)} already done)" if plan.manifest is not None else "")

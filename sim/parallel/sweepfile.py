@@ -3,22 +3,29 @@
 A sweep file (`runs/*.toml`) names an experiment, fixed `[params]`, a `[grid]` of lists and
 optional `[[zip]]` groups of lists that vary together. Grid points are the product of the
 axes in order: the `[grid]` keys as written, then any list-valued default that the file
-leaves unset (e.g. closed-loop `rho`), then the zip groups; the first axis varies slowest.
-Keys, kinds, defaults and valid ranges are the experiment's option table (`OPTIONS` of
-`sim.experiments.<experiment>`), and each point's config is built by the experiment's own
-`config_from`: a sweep accepts exactly what `composim <experiment>` accepts, one value per
-grid point.
+leaves unset (e.g. closed-loop `rho`) or that `[params]` sets to a word for a list
+(`interface = "all"`), then the zip groups; the first axis varies slowest. A word for a
+list (`all`, `paper` for `interface`, as on the command line) stands for its names where
+it is written: in a `[grid]` list, in place; in a zip group, its row is repeated for each
+name, the group's other values alike. Keys, kinds, defaults and valid ranges are the
+experiment's option table (`OPTIONS` of `sim.experiments.<experiment>`), and each point's
+config is built by the experiment's own `config_from`: a sweep accepts exactly what
+`composim <experiment>` accepts, one value per grid point. What the file leaves to
+defaults is said in `Sweep.notes`, which `run_sweep` writes to stderr.
 """
 
 from __future__ import annotations
 
 import codecs
+import errno
 import hashlib
 import itertools
 import json
 import math
 import operator
+import os
 import re
+import stat
 import time
 import tomllib
 from collections.abc import Callable
@@ -82,6 +89,8 @@ class Sweep:
             grid and zip, as a sweep file would state them.
         axes: Keys of each axis, in grid order (a zip group is one axis of several keys).
         points: The grid points, in grid order.
+        notes: Lines for stderr about what the file leaves to defaults (a parameter the
+            file does not set that takes the command line's list, a file without [grid]).
     """
 
     path: Path
@@ -89,6 +98,7 @@ class Sweep:
     resolved: dict
     axes: tuple[tuple[str, ...], ...]
     points: tuple[GridPoint, ...]
+    notes: tuple[str, ...] = ()
 
     @property
     def varying(self) -> tuple[str, ...]:
@@ -116,6 +126,7 @@ class _Axis:
     keys: tuple[str, ...]
     rows: tuple[tuple[str, ...], ...]  # command-line spellings, one tuple per value
     label: str  # where the file sets it, for messages
+    note: str = ""  # how a word such as 'all' was expanded, for messages
 
 
 MAX_POINTS = 100_000  # grid points a sweep may have unless --max-points says otherwise
@@ -137,8 +148,10 @@ def load_sweep(
         log: Receives progress lines while a grid of PLAN_PROGRESS_POINTS or more is planned.
 
     Raises:
-        UsageError: a missing or malformed file, an unknown key, a wrong type, an empty list,
-            zip lists of unequal length, a duplicated value, a value the command line would
+        UsageError: a missing or malformed file (also: not a regular file, larger than
+            SWEEP_FILE_MAX_BYTES, nested too deeply for the parser, a dotted key of more
+            than MAX_KEY_PARTS parts), an unknown key, a wrong type, an empty list, zip
+            lists of unequal length, a duplicated value, a value the command line would
             refuse, or more than `max_points` grid points; the message names the file and
             the key.
     """
@@ -162,7 +175,34 @@ def load_sweep(
         resolved=resolved,
         axes=tuple(a.keys for a in axes if len(a.rows) > 1),
         points=tuple(points),
+        notes=_notes(reader, size),
     )
+
+
+def _notes(reader: _SweepReader, size: int) -> tuple[str, ...]:
+    """What a sweep file leaves to defaults, said on stderr before the sweep runs: the
+    parameters it does not set whose command-line default is a list (each an axis of the
+    grid), and a file without [grid] or [[zip]] axes (one grid point, or the axes that
+    defaults and [params] words such as interface = "all" make)."""
+    taken = [(k, n) for k, n in reader.defaulted if n > 1]
+    points = "one grid point" if size == 1 else f"{size:,} grid points"
+    defaults = "the command line's default " + ", ".join(f"{k} ({n} values)" for k, n in taken)
+    if not reader.grid and not reader.zips:
+        words = [
+            f"params.{k} = '{reader.params[k].strip()}' ({len(v)} values)"
+            for k, v in reader.expanded.items()
+            if len(v) > 1
+        ]
+        sources = ([defaults] if taken else []) + words
+        whence = f", from {' and '.join(sources)}" if sources else ""
+        return (f"sweep: {reader.name} has no [grid]: {points}{whence}",)
+    if taken:
+        keys = " and ".join(k for k, _ in taken)
+        verb = "is" if len(taken) == 1 else "are"
+        return (
+            f"sweep: {keys} {verb} not set in {reader.name}: the grid takes {defaults}; {points}",
+        )
+    return ()
 
 
 class _SweepReader:
@@ -196,9 +236,18 @@ class _SweepReader:
             self.fail("zip: expected [[zip]] tables")
         self.where: dict[str, str] = {}
         self.fixed: dict[str, str] = {}
+        self.expanded: dict[str, tuple[str, ...]] = {}  # params set to a word such as 'all'
+        self.defaulted: list[tuple[str, int]] = []  # (key, values) of the defaults taken
+        self.words = {  # words for lists of names (interface 'all', 'paper'), per key
+            o.key: dict(o.expand) for o in parameters(self.experiment) if o.expand and o.condition
+        }
         for key, value in self.params.items():
             self.claim(key, f"params.{key}")
-            self.fixed[key] = self.text(key, f"params.{key}", value)
+            text = self.text(key, f"params.{key}", value)
+            if self.word(key, text):
+                self.expanded[key] = self.expand(key, [text])
+            else:
+                self.fixed[key] = text
 
     def fail(self, message: str):
         raise UsageError(f"{self.name}: {message}")
@@ -218,12 +267,33 @@ class _SweepReader:
     def texts(self, key: str, label: str, values) -> list[str]:
         return [self.text(key, label, v) for v in _values(self.name, label, values)]
 
+    def word(self, key: str, text: str) -> bool:
+        """Whether `text` is a word that stands for a list of names (interface 'all')."""
+        return text.strip() in self.words.get(key, {})
+
+    def expand(self, key: str, texts: list[str]) -> tuple[str, ...]:
+        """`texts` with each word replaced by the names it stands for, in place."""
+        out: list[str] = []
+        for t in texts:
+            out.extend(self.words[key][t.strip()] if self.word(key, t) else (t,))
+        return tuple(out)
+
+    def note(self, key: str, texts) -> str:
+        """What the words among `texts` stand for, for messages ('' when there are none)."""
+        used = dict.fromkeys(t.strip() for t in texts if self.word(key, t))
+        shown = "; ".join(f"'{w}' stands for {', '.join(self.words[key][w])}" for w in used)
+        return f" ({shown})" if shown else ""
+
     def grid_axes(self) -> list[_Axis]:
         axes = []
         for key, values in self.grid.items():
             label = f"grid.{key}"
             self.claim(key, label)
-            axes.append(_Axis((key,), tuple((t,) for t in self.texts(key, label, values)), label))
+            texts = self.texts(key, label, values)
+            rows = tuple((t,) for t in self.expand(key, texts)) if key in self.words else None
+            axes.append(
+                _Axis((key,), rows or tuple((t,) for t in texts), label, self.note(key, texts))
+            )
         return axes
 
     def zip_axes(self) -> list[_Axis]:
@@ -239,45 +309,147 @@ class _SweepReader:
             if len({len(c) for c in columns}) > 1:
                 sizes = ", ".join(f"{k}: {len(c)}" for k, c in zip(group, columns, strict=True))
                 self.fail(f"{label}: the lists have unequal lengths ({sizes})")
-            axes.append(_Axis(tuple(group), tuple(zip(*columns, strict=True)), label))
+            # a word such as 'all' stands for its names at that row: the row is repeated
+            # for each name, the group's other values alike
+            rows = [
+                row
+                for written in zip(*columns, strict=True)
+                for row in itertools.product(
+                    *(
+                        self.expand(k, [t]) if k in self.words else (t,)
+                        for k, t in zip(group, written, strict=True)
+                    )
+                )
+            ]
+            note = "".join(self.note(k, c) for k, c in zip(group, columns, strict=True))
+            axes.append(_Axis(tuple(group), tuple(rows), label, note))
         return axes
 
     def default_axes(self) -> list[_Axis]:
-        """An axis for each list-valued default the file leaves unset (e.g. closed-loop rho)."""
+        """An axis for each list-valued default the file leaves unset (e.g. closed-loop rho)
+        and for each such parameter that [params] sets to a word such as interface 'all'."""
         axes = []
         defaults = {o.key: o.default for o in EXPERIMENT_OPTIONS[self.experiment][0]}
         for key in CONDITION_PARAMETERS[self.experiment]:
-            if key in self.where:
+            if key in self.expanded:
+                texts, label = list(self.expanded[key]), self.where[key]
+                note = self.note(key, [self.params[key]])
+            elif key in self.where:
                 continue
-            texts = [t.strip() for t in str(defaults[key]).split(",")]
-            self.where[key] = f"{key} (the command line's default)"
+            else:
+                texts = [t.strip() for t in str(defaults[key]).split(",")]
+                self.where[key] = label = f"{key} (the command line's default)"
+                note = ""
+                self.defaulted.append((key, len(texts)))
             if len(texts) == 1:
                 self.fixed[key] = texts[0]
             else:
-                axes.append(_Axis((key,), tuple((t,) for t in texts), self.where[key]))
+                axes.append(_Axis((key,), tuple((t,) for t in texts), label, note))
         return axes
 
 
+SWEEP_FILE_MAX_BYTES = 8 << 20  # a sweep file lists axes: a few kB (a long zip: a few MB)
+# A sweep file's keys are at most two deep (`params.trials`); tomllib's time and memory grow
+# with the square of a dotted key's length (a key 100,000 deep takes tens of GB), so a chain
+# of more dotted parts than this is refused before the parse.
+MAX_KEY_PARTS = 8
+_BASIC = r"""(?:[^"\\\n]++|\\[^\n]?)*+"""  # a basic string's body: no newline
+_KEY_PART = r"(?:[A-Za-z0-9_-]++|\"" + _BASIC + r""""|'[^'\n]*+')"""  # bare or quoted
+_TOKENS = re.compile(
+    # MAX_KEY_PARTS parts each followed by a dot, outside strings and comments
+    r"(?P<key>(?<![A-Za-z0-9_-])(?:"
+    + _KEY_PART
+    + r"[ \t]*+\.[ \t]*+){"
+    + str(MAX_KEY_PARTS)
+    + "})"
+    # strings and comments, skipped whole (a value such as "a.b.c" is not a key)
+    + r'''|"""[\s\S]*?"""|'{3}[\s\S]*?'{3}'''
+    # a string the line ends before it closes is skipped to the end of the line
+    + r'|"'
+    + _BASIC
+    + r"""(?:"|(?=\n)|\Z)|'[^'\n]*+(?:'|(?=\n)|\Z)|#[^\n]*+"""
+)
+
+
+def _deep_dotted_key(text: str) -> bool:
+    """Whether the TOML text has a dotted key (or table name) of more than MAX_KEY_PARTS
+    parts; linear in the text (possessive quantifiers: no backtracking into a part)."""
+    return any(m.lastgroup == "key" for m in _TOKENS.finditer(text))
+
+
 def _read_toml(path: Path) -> dict:
-    if not path.exists():
-        raise UsageError(f"sweep file '{path}' does not exist")
-    if not path.is_file():
-        raise UsageError(f"sweep file '{path}' is not a file")
+    data = _read_sweep_file(path)
     try:
-        with open(path, "rb") as f:
-            data = f.read()
         if data.startswith(codecs.BOM_UTF8):  # written by some editors; not part of the TOML
             data = data[len(codecs.BOM_UTF8) :]
-        return tomllib.loads(data.decode("utf-8"))
+        text = data.decode("utf-8")
+        if _deep_dotted_key(text):
+            raise UsageError(
+                f"{path}: malformed TOML: a dotted key of more than {MAX_KEY_PARTS} parts "
+                "(a sweep file's keys are at most two deep, as in params.trials)"
+            )
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"{path}: malformed TOML: {exc}") from None
     except UnicodeDecodeError:
         raise UsageError(f"{path}: malformed TOML: the file is not UTF-8 text") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts (4,300)
+        why = "an integer of more digits than Python reads" if "digits" in str(exc) else exc
+        raise UsageError(f"{path}: malformed TOML: {why}") from None
+    except (RecursionError, MemoryError):
+        raise UsageError(
+            f"{path}: malformed TOML: arrays or tables nested too deeply for a sweep file"
+        ) from None
+
+
+def _read_sweep_file(path: Path) -> bytes:
+    """The bytes of a sweep file: a regular file (through links) of at most
+    SWEEP_FILE_MAX_BYTES; refuses anything else in one line saying what it is."""
+    try:
+        info = os.stat(path)
     except OSError as exc:
-        raise UsageError(f"sweep file '{path}': cannot read it ({exc.strerror})") from None
+        raise UsageError(_unreadable(path, exc)) from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "a FIFO, device or socket"
+        raise UsageError(f"sweep file '{path}' is not a file: it is {kind}")
+    if info.st_size > SWEEP_FILE_MAX_BYTES:
+        raise UsageError(
+            f"sweep file '{path}' has {info.st_size:,} bytes, more than a sweep file's "
+            f"{SWEEP_FILE_MAX_BYTES:,}"
+        )
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):  # replaced since the stat
+                raise UsageError(f"sweep file '{path}' is not a file: it was replaced")
+            data = f.read(SWEEP_FILE_MAX_BYTES + 1)
+    except OSError as exc:
+        raise UsageError(_unreadable(path, exc)) from None
+    if len(data) > SWEEP_FILE_MAX_BYTES:
+        raise UsageError(f"sweep file '{path}' is larger than {SWEEP_FILE_MAX_BYTES:,} bytes")
+    return data
+
+
+def _unreadable(path: Path, exc: OSError) -> str:
+    """What a path that cannot be opened is: missing, a link to nothing, a loop, ..."""
+    if exc.errno == errno.ENOENT:
+        if os.path.islink(path):
+            target = os.readlink(path)
+            return f"sweep file '{path}' is a symbolic link to '{target}', which does not exist"
+        return f"sweep file '{path}' does not exist"
+    if exc.errno == errno.ELOOP:
+        return f"sweep file '{path}' is a symbolic link loop (its links never reach a file)"
+    if exc.errno == errno.ENOTDIR:
+        return f"sweep file '{path}': a part of the path is not a folder"
+    return f"sweep file '{path}': cannot read it ({exc.strerror or exc})"
+
+
+MAX_INTEGER_BITS = 256  # beyond every option's range; longer integers are not spelt out
 
 
 def _show(value) -> str:
+    if isinstance(value, int) and not isinstance(value, bool) and _too_long(value):
+        return f"an integer of {value.bit_length():,} bits"
     if isinstance(value, dict):
         return "a table"
     if isinstance(value, list):
@@ -287,6 +459,20 @@ def _show(value) -> str:
     if isinstance(value, bool | int | float):
         return json.dumps(value) if not isinstance(value, float) else repr(value)
     return f"a {type(value).__name__}"
+
+
+def _too_long(value: int) -> bool:
+    """An integer too long to spell (TOML's hexadecimal 0xfff... has no digit limit)."""
+    return value.bit_length() > MAX_INTEGER_BITS
+
+
+def _integer_text(name: str, label: str, value: int) -> str:
+    if _too_long(value):
+        raise UsageError(
+            f"{name}: {label}: an integer of {value.bit_length():,} bits is outside every "
+            "valid range"
+        )
+    return str(value)
 
 
 def _values(name: str, label: str, values) -> list:
@@ -307,11 +493,11 @@ def _cli_text(name: str, label: str, kind: str, value) -> str:
     if kind == NUMBER:
         if isinstance(value, bool) or not isinstance(value, int | float):
             wrong("a number")
-        return repr(value) if isinstance(value, float) else str(value)
+        return repr(value) if isinstance(value, float) else _integer_text(name, label, value)
     if kind == INTEGER:
         if isinstance(value, bool) or not isinstance(value, int):
             wrong("an integer")
-        return str(value)
+        return _integer_text(name, label, value)
     if kind == NAME:
         if not isinstance(value, str):
             wrong("a string")
@@ -333,7 +519,14 @@ def _cli_text(name: str, label: str, kind: str, value) -> str:
         raise UsageError(
             f"{name}: {label}: expected a list of levels such as [0.5, 0.95], got {_show(value)}"
         )
-    return ",".join(repr(v) if isinstance(v, float) else str(v) for v in value)
+    return ",".join(
+        repr(v)
+        if isinstance(v, float)
+        else v
+        if isinstance(v, str)
+        else _integer_text(name, label, v)
+        for v in value
+    )
 
 
 _OPTION = re.compile(r"^--([a-z0-9-]+): (.*)$", re.DOTALL)
@@ -436,7 +629,9 @@ def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: 
             token = _token(row)
             if token in seen:
                 shown = ", ".join(_show(v) for v in row)
-                raise UsageError(f"{name}: {axis.label}: {shown} is listed more than once")
+                raise UsageError(
+                    f"{name}: {axis.label}: {shown} is listed more than once{axis.note}"
+                )
             seen[token] = i
         columns = {k: [r[j] for r in rows] for j, k in enumerate(axis.keys)}
         if axis.label.startswith("zip#"):

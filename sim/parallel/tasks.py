@@ -11,6 +11,7 @@ chunk sizes, and equal to the `composim closedloop` row of the same parameters.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -147,9 +148,10 @@ def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str 
 
     A record must be the one this task of this sweep writes: same task, grid point and
     trial range, the sweep's config hash, and results of the right shape. Closed-loop
-    totals are non-negative integers that a set of `task.trials` trials of at most
-    `max_steps` steps can have; open-loop and calibration rows are one row of plain values
-    whose parameters are the grid point's.
+    totals must be counts that `task.trials` trials of the scenario can have, every
+    relation between them holding (`check_totals`); open-loop and calibration rows are one
+    row of plain values with the experiment's columns, whose parameters are the grid
+    point's and whose shares, probabilities and correlations are in their ranges.
     """
     if not isinstance(record, dict):
         return "not a JSON object"
@@ -160,33 +162,127 @@ def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str 
             return f"its {key} is not this sweep's task's"
     if task.experiment == "closedloop":
         return _check_totals(task, record.get("totals"))
-    return _check_rows(point, record.get("rows"))
+    return _check_rows(task, point, record.get("rows"))
 
 
-def _check_totals(task: Task, totals) -> str | None:
+@functools.lru_cache(maxsize=64)
+def moves_to_goal(scenario) -> int | None:
+    """Moves the robot needs from its start to the goal, as the engines move it (the same
+    float additions, `sim.engines.compiled.robot_positions`), or None when max_steps moves
+    do not reach it (then every trial times out)."""
+    x, step = float(scenario.robot_start_x), scenario.step_length
+    for moves in range(scenario.max_steps + 1):
+        if scenario.reached_goal(x):
+            return moves
+        x += step
+    return None
+
+
+def _fewest_squares(total: int, count: int) -> int:
+    """The least sum of squares of `count` integers that add up to `total` (all equal
+    but for one unit: floor and ceiling of the mean)."""
+    if count == 0:
+        return 0
+    q, r = divmod(total, count)
+    return (count - r) * q * q + r * (q + 1) * (q + 1)
+
+
+def _most_squares(total: int, count: int, lo: int, hi: int) -> int:
+    """The largest sum of squares of `count` integers in [lo, hi] that add up to `total`
+    (all at an end of the range but one)."""
+    if count == 0 or hi == lo:
+        return count * lo * lo
+    k, r = divmod(total - count * lo, hi - lo)
+    if k >= count:
+        return count * hi * hi
+    return k * hi * hi + (lo + r) ** 2 + (count - k - 1) * lo * lo
+
+
+def _sums_problem(total: int, squares: int, count: int, lo: int, hi: int) -> str | None:
+    """Why `total` and `squares` cannot be the sum and the sum of squares of `count`
+    integers in [lo, hi], or None."""
+    if not count * lo <= total <= count * hi:
+        return f"a sum {total} outside [{count * lo}, {count * hi}]"
+    if not _fewest_squares(total, count) <= squares <= _most_squares(total, count, lo, hi):
+        return f"a sum of squares {squares} that no such integers of sum {total} have"
+    if (squares - total) % 2:  # x^2 - x = x (x - 1) is even
+        return f"a sum of squares {squares} and a sum {total} that differ by an odd number"
+    return None
+
+
+def check_totals(totals, trials: int, scenario) -> str | None:
+    """Why `totals` cannot be the `ConditionTotals` of `trials` trials of `scenario`, or
+    None: every relation that holds between the counts of real trials is checked.
+
+    Per trial (SPEC section 4, `sim.engines.step.run_trials`): each step is a stop or a
+    move, and the robot is at the goal after exactly N moves (`moves_to_goal`). So a trial
+    that arrives takes stop_steps + N steps, N to T = max_steps, and one that times out
+    takes T steps with T - stop_steps < N moves, so it stops T - N + 1 to T times; a trial
+    that collides after a move also overlaps during that step (swept), so collisions <=
+    swept collisions <= trials, and timeouts <= trials. With O timeouts, the step sums less
+    the timeouts' O T (and O T^2) are the sums of the arrivals' steps, and the stop sums
+    less the arrivals' (their steps less N each) are the timeouts'; each part's sum and sum
+    of squares must be those of so many integers in its range (the sum in range, the sum of
+    squares between its least and largest for that sum, and of the sum's parity).
+    """
     if not isinstance(totals, dict) or set(totals) != set(TOTALS_FIELDS):
         return f"totals: expected the fields {', '.join(TOTALS_FIELDS)}"
     bad = [k for k in TOTALS_FIELDS if not _is_count(totals[k])]
     if bad:
         return f"totals.{bad[0]}: not a non-negative integer"
     t = ConditionTotals(**totals)
-    n, top = task.trials, task.config.scenario.max_steps
-    consistent = (
-        t.trials == n
-        and max(t.collisions, t.swept_collisions, t.timeouts) <= n
-        and t.steps_sum <= n * top
-        and t.stop_steps_sum <= t.steps_sum
-        and t.steps_sum >= t.timeouts * top
-        # integers in [0, top]: sum^2 <= n sum(x^2) (Cauchy-Schwarz) and sum(x^2) <= top sum
-        and t.stop_steps_sum**2 <= n * t.stop_steps_sq_sum <= n * top * t.stop_steps_sum
-        and t.steps_sum**2 <= n * t.steps_sq_sum <= n * top * t.steps_sum
-    )
-    if not consistent:
-        return f"totals: not the counts of {n} trials of at most {top} steps"
+    n, top = trials, scenario.max_steps
+    if t.trials != n:
+        return f"totals.trials is {t.trials}, the task has {n} trials"
+    for key in ("swept_collisions", "timeouts"):
+        if getattr(t, key) > n:
+            return f"totals.{key} is {getattr(t, key)}, more than the {n} trials"
+    if t.collisions > t.swept_collisions:
+        return (
+            f"totals.collisions {t.collisions} exceed totals.swept_collisions "
+            f"{t.swept_collisions} (a trial that collides after a move overlaps during it)"
+        )
+    moves = moves_to_goal(scenario)
+    timeouts, arrivals = t.timeouts, n - t.timeouts
+    if moves == 0:  # the robot starts at the goal: every trial ends after its first step
+        if timeouts or t.steps_sum != n or t.steps_sq_sum != n:
+            return f"totals: the robot starts at the goal, so each of {n} trials takes 1 step"
+        why = _sums_problem(t.stop_steps_sum, t.stop_steps_sq_sum, n, 0, 1)
+        return None if why is None else f"totals: stop steps of {n} one-step trials with {why}"
+    if moves is None:  # the goal is beyond max_steps moves
+        if arrivals:
+            return (
+                f"totals.timeouts is {timeouts} of {n}, but {top} steps do not reach the "
+                "goal: every trial times out"
+            )
+        moves = top + 1
+    steps = t.steps_sum - timeouts * top
+    steps_sq = t.steps_sq_sum - timeouts * top * top
+    why = _sums_problem(steps, steps_sq, arrivals, moves, top)
+    if why is not None:
+        return (
+            f"totals: steps_sum {t.steps_sum} and steps_sq_sum {t.steps_sq_sum} less the "
+            f"{timeouts} timeouts' {top} steps each leave, for {arrivals} arrivals of "
+            f"{moves} to {top} steps each, {why}"
+        )
+    stops = t.stop_steps_sum - (steps - arrivals * moves)
+    stops_sq = t.stop_steps_sq_sum - (steps_sq - 2 * moves * steps + arrivals * moves * moves)
+    lo = max(top - moves + 1, 0)
+    why = _sums_problem(stops, stops_sq, timeouts, lo, top)
+    if why is not None:
+        return (
+            f"totals: stop_steps_sum {t.stop_steps_sum} and stop_steps_sq_sum "
+            f"{t.stop_steps_sq_sum} less the arrivals' (their steps less {moves} moves each) "
+            f"leave, for {timeouts} timeouts of {lo} to {top} stops each, {why}"
+        )
     return None
 
 
-def _check_rows(point: GridPoint, rows) -> str | None:
+def _check_totals(task: Task, totals) -> str | None:
+    return check_totals(totals, task.trials, task.config.scenario)
+
+
+def _check_rows(task: Task, point: GridPoint, rows) -> str | None:
     if not (isinstance(rows, list) and len(rows) == 1 and isinstance(rows[0], dict)):
         return "rows: expected one row"
     (row,) = rows
@@ -199,7 +295,99 @@ def _check_rows(point: GridPoint, rows) -> str | None:
     for key, value in point.params.items():
         if key in row and row[key] != value:
             return f"rows: its {key} is not the grid point's"
+    if task.experiment == "openloop":
+        return _check_openloop_row(point.config, row)
+    return _check_calibration_row(point.config, row)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_fraction(value) -> bool:
+    return _is_number(value) and 0.0 <= value <= 1.0
+
+
+def _is_share(value, count: int) -> bool:
+    """A fraction of `count` samples, k / count, as `np.mean` of booleans gives it."""
+    return _is_fraction(value) and round(value * count) / count == value
+
+
+def _fields(row: dict, expected: dict[str, tuple]) -> str | None:
+    """Why `row` does not have exactly the keys of `expected`, each of the kind that the
+    check beside it accepts, or None. A check is (test, what it accepts, nested keys)."""
+    if set(row) != set(expected):
+        odd = sorted(set(row) ^ set(expected))[0]
+        what = "missing" if odd in expected else "not a column of this experiment"
+        return f"rows: '{odd}' is {what}"
+    for key, (test, what, keys) in expected.items():
+        value = row[key]
+        if keys is None:
+            values = [value]
+        elif not isinstance(value, dict) or set(value) != set(keys):
+            return f"rows: {key}: expected the keys {', '.join(keys)}"
+        else:
+            values = list(value.values())
+        if not all(test(v) for v in values):
+            return f"rows: {key}: expected {what}"
     return None
+
+
+def _check_openloop_row(config, row: dict) -> str | None:
+    """An open-loop row: its coverages are shares of `samples` held-out samples, its
+    probabilities, scores and correlation in their ranges (`evaluate_with_details`)."""
+    n = config.samples
+    share = (lambda v: _is_share(v, n), f"a share of the {n} samples")
+    prob = (_is_fraction, "a number in [0, 1]")
+    return _fields(
+        row,
+        {
+            "rho": (_is_number, "a number", None),
+            "horizon": (_is_number, "a number", None),
+            "interface": (lambda v: isinstance(v, str), "a name", None),
+            "variance": (lambda v: _is_number(v) and not v < 0, "a number >= 0", None),
+            "coverage": (*share, config.levels),
+            "analytic_coverage": (lambda v: v is None or prob[0](v), prob[1], config.levels),
+            "nll": (_is_number, "a number", None),
+            "brier": (*prob, None),
+            "ece": (*prob, None),
+            "component_coverage": (*share, ("position", "velocity")),
+            "achieved_rho": (
+                lambda v: _is_number(v) and not abs(v) > 1.0,
+                "a correlation in [-1, 1]",
+                None,
+            ),
+        },
+    )
+
+
+def _check_calibration_row(config, row: dict) -> str | None:
+    """A calibration row: the fraction of `reps` repetitions within tolerance, and
+    quantiles of coverages (`run_calibration_study`)."""
+    from sim.experiments.calibration import QUANTILES
+
+    reps = config.reps
+    prob = (_is_fraction, "a number in [0, 1]")
+    return _fields(
+        row,
+        {
+            "rho": (_is_number, "a number", None),
+            "n_cal": (_is_count, "an integer", None),
+            "reps": (_is_count, "an integer", None),
+            "tolerance": (_is_number, "a number", None),
+            "fraction_within_tolerance": (
+                lambda v: _is_share(v, reps),
+                f"a share of the {reps} repetitions",
+                None,
+            ),
+            "analytic_coverage_quantiles": (
+                lambda v: v is None or _is_fraction(v),
+                "a number in [0, 1] or null",
+                QUANTILES,
+            ),
+            "test_coverage_quantiles": (*prob, QUANTILES),
+        },
+    )
 
 
 def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict:
