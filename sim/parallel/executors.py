@@ -7,6 +7,7 @@ whatever the sweep's size.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 from collections import deque
@@ -155,6 +156,9 @@ def _run_processes(tasks: list[Task], workers: int, on_done, log, compiled: bool
 
 
 SCHEDULER_TIMEOUT_S = 10.0  # [s] to reach a --scheduler and hear its handshake
+PICKLE_PROTOCOL = 5  # pickle.HIGHEST_PROTOCOL since Python 3.8, as distributed's handshake says
+HANDSHAKE_MAX_BYTES = 1 << 16  # [B] a scheduler's handshake has some 70; more is refused unread
+CLOSED_AT_ONCE = "it closed the connection without answering"
 ABANDON_WAIT_S = 0.5  # [s] at most for the local cluster's event loop to stop
 
 
@@ -216,21 +220,26 @@ def connect_scheduler(address: str):
     """A Dask Client of the scheduler at `address`, reached within SCHEDULER_TIMEOUT_S.
 
     A refused connection is reported at once (distributed would retry it until its
-    timeout), and a listener that never answers distributed's handshake (which has no
-    timeout of its own) when the bound expires. One deadline covers every step.
+    timeout), and a listener that never answers when the bound expires. One deadline covers
+    every step. The peer's handshake is read by composim first, not by distributed, whose
+    reader allocates whatever length the first 8 bytes announce (2**60 bytes from a peer
+    that is not Dask) and unpickles what the handshake holds: here at most
+    HANDSHAKE_MAX_BYTES are read, as msgpack data only, and a peer that is not a Dask
+    scheduler (a web server, a TLS port, one that closes at once or sends garbage) is named
+    as such.
 
     Raises:
         UsageError: one line naming the address and why it cannot be reached.
     """
-    import asyncio
     import socket
+    import ssl
     import time
 
     from distributed import Client
-    from distributed.comm import connect
-    from distributed.security import Security
 
-    host, _, port = address.split("://", 1)[1].rpartition(":")
+    scheme, _, location = address.partition("://")
+    host, _, port = location.rpartition(":")
+    host = host.strip("[]")
     deadline = time.monotonic() + SCHEDULER_TIMEOUT_S
 
     def left() -> float:
@@ -241,18 +250,133 @@ def connect_scheduler(address: str):
 
     silent = f"no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s"
 
-    async def handshake():
-        comm = await connect(address, timeout=left(), **Security().get_connection_args("client"))
-        await comm.close()
+    context = None
+    if scheme == "tls":
+        from distributed.security import Security
 
+        context = Security().get_connection_args("client")["ssl_context"]
+        if context is None:
+            refuse(
+                "a tls:// address needs distributed's TLS settings: distributed.comm.tls."
+                "ca-file, distributed.comm.tls.client.cert and distributed.comm.tls.client.key"
+            )
     try:
-        socket.create_connection((host.strip("[]"), int(port)), left()).close()
-        asyncio.run(asyncio.wait_for(handshake(), left()))
+        with socket.create_connection((host, int(port)), left()) as raw:
+            raw.settimeout(left())
+            sock = context.wrap_socket(raw, server_hostname=host) if context else raw
+            with sock:
+                problem = _handshake_problem(sock, deadline)
+    except TimeoutError:
+        refuse(silent)
+    except ssl.SSLError as exc:
+        refuse(f"TLS: {getattr(exc, 'verify_message', None) or exc.reason or exc}")
+    except ConnectionResetError:  # accepted, then reset before a word (however it raced)
+        problem = CLOSED_AT_ONCE
+    except OSError as exc:
+        refuse(exc.strerror or str(exc) or type(exc).__name__)
+    if problem == CLOSED_AT_ONCE and scheme == "tcp":
+        problem += "; a TLS scheduler's address is tls://HOST:PORT"
+    if problem is not None:
+        raise UsageError(f"--scheduler: {address} is not a Dask scheduler ({problem})")
+    try:  # it shook hands as a scheduler does: distributed's own connection from here on
         return Client(address, timeout=left())
     except TimeoutError:
         refuse(silent)
     except OSError as exc:
         refuse(exc.strerror or str(exc) or type(exc).__name__)
+    except Exception as exc:  # what distributed raised while connecting, on one line
+        refuse(f"after its handshake: {type(exc).__name__}: {exc}")
+
+
+def _handshake_problem(sock, deadline: float) -> str | None:
+    """Send distributed's client handshake on `sock` and read the peer's: None if it is a
+    Dask scheduler's, else why not.
+
+    A message of distributed's TCP protocol is its length (8 bytes), the number of its
+    frames and their lengths (8 bytes each), then the frames; a handshake is one frame, a
+    msgpack map with "compression" and "pickle-protocol". At most 8 + HANDSHAKE_MAX_BYTES
+    bytes are read, each read bounded by `deadline`, and decoded as msgpack data only.
+
+    Raises:
+        TimeoutError: nothing arrived before `deadline`.
+    """
+    import struct
+    import sys
+    import time
+
+    import msgpack
+
+    ours = msgpack.packb(
+        {
+            "compression": None,
+            "python": tuple(sys.version_info)[:3],
+            "pickle-protocol": PICKLE_PROTOCOL,
+        }
+    )
+    received = bytearray()
+
+    def fill(n: int, until: Callable[[], object] = lambda: False) -> bool:
+        """Read until `received` holds `n` bytes or `until()`; False if the peer closed."""
+        while len(received) < n and not until():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            sock.settimeout(left)
+            try:
+                chunk = sock.recv(min(n - len(received), 1 << 16))
+            except ConnectionError:  # reset: closed, for what it says
+                return False
+            if not chunk:
+                return False
+            received.extend(chunk)
+        return True
+
+    def foreign() -> str | None:
+        """The protocol that the peer's first bytes are of, if they are HTTP's or TLS's."""
+        if received.startswith(b"HTTP/"):
+            return "it answered in HTTP: a scheduler's own port is not its dashboard's"
+        record, version, length = received[:1], received[1:3], received[3:5]
+        tls = record in (b"\x15", b"\x16") and version in (b"\x03\x01", b"\x03\x02", b"\x03\x03")
+        if tls and any(length):
+            return "it answered in TLS: a TLS scheduler's address is tls://HOST:PORT"
+        return None
+
+    garbled = "it answered with data that is not Dask's protocol"
+
+    def alien() -> str | None:
+        """Why the bytes received so far cannot begin a handshake, as soon as they show
+        it: its length, below 2**24, has 0 in its 5 high bytes (native order, as Dask's)."""
+        high = received[3:8] if sys.byteorder == "little" else received[:5]
+        return foreign() or (garbled if any(high) else None)
+
+    try:
+        with contextlib.suppress(ConnectionError):  # if closed, what it sent is still read
+            sock.sendall(struct.pack("QQQ", 16 + len(ours), 1, len(ours)) + ours)
+        if not fill(8, until=alien):
+            if not received:
+                return CLOSED_AT_ONCE
+            return alien() or "it closed the connection in mid-answer"
+        if foreign() or len(received) < 8:
+            return alien()
+        (size,) = struct.unpack_from("Q", received)
+        if not 16 <= size <= HANDSHAKE_MAX_BYTES:
+            return f"{garbled}: it announced a message of {size} bytes"
+        if not fill(8 + size):
+            return "it closed the connection in mid-answer"
+    except TimeoutError:
+        if not received:
+            raise
+        return foreign() or f"its answer was not complete within {SCHEDULER_TIMEOUT_S:g} s"
+    frames, length = struct.unpack_from("QQ", received, 8)  # a handshake is one frame
+    if frames != 1 or length != size - 16:
+        return garbled
+    try:
+        info = msgpack.unpackb(received[24:], use_list=False, strict_map_key=False)
+    except Exception:  # any failure to decode is the peer's
+        return garbled
+    if not isinstance(info, dict) or not {"compression", "pickle-protocol"} <= info.keys():
+        return garbled
+    return None
 
 
 def abandon_dask() -> None:
