@@ -7,6 +7,7 @@ import hashlib
 import io
 import math
 import os
+import re
 import stat
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,10 @@ from sim.errors import UsageError
 
 MIN_ROWS = 10  # fewest complete rows an audit (or a group) accepts [rows]
 MAX_PIPE_BYTES = 1 << 31  # most bytes read from a pipe, which is held in memory [bytes]
+# The longest CSV header line, its terminator (and a byte-order mark) included [bytes]:
+# pyarrow's CSV block, which must hold the whole header line
+HEADER_MAX_BYTES = 1 << 20
+_LINE_END = re.compile(rb"\r\n|\r|\n")
 FIFO_WAIT = 2.0  # how long a FIFO that no writer has opened is waited for [s]
 
 
@@ -183,21 +188,55 @@ def _first_line(message: str) -> str:
     return lines[0] if lines else type(message).__name__
 
 
+def _header_line(source: _Source) -> bytes:
+    """The CSV's first line as bytes, its terminator included (a byte-order mark too).
+
+    Raises:
+        UsageError: the line is longer than HEADER_MAX_BYTES.
+    """
+    with source.binary() as f:
+        head = f.read(HEADER_MAX_BYTES + 2)  # + 2: a "\r\n" just at the limit
+    end = _LINE_END.search(head)
+    line = head[: end.end()] if end else head
+    if len(line) > HEADER_MAX_BYTES:
+        raise UsageError(
+            f"FILE: the header line of '{source.path}' is longer than "
+            f"{HEADER_MAX_BYTES >> 20} MiB, the most the audit reads: is it a CSV log? (keep "
+            "the columns the audit reads, or shorten their names)"
+        )
+    return line
+
+
 def _csv_header(source: _Source) -> list[str]:
     path = source.path
     try:
         # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first name,
         # as for pyarrow, which reads the data
-        with io.TextIOWrapper(source.binary(), encoding="utf-8-sig", newline="") as f:
-            line = f.readline(1 << 20)
+        line = _header_line(source).decode("utf-8-sig")
     except UnicodeDecodeError:
         raise UsageError(f"FILE: '{path}' is neither Parquet nor UTF-8 CSV") from None
     if "\x00" in line:
         raise UsageError(f"FILE: '{path}' is neither Parquet nor CSV (binary content)")
-    names = next(csv.reader([line]), [])
+    if not line.endswith(("\n", "\r")):  # a file of one line: a quote it leaves open shows
+        line += "\n"
+    try:
+        names = next(csv.reader([line]), [])
+    except csv.Error as exc:
+        if "field larger than field limit" in str(exc):
+            raise UsageError(
+                f"FILE: the header line of '{path}' holds a column name longer than "
+                f"{csv.field_size_limit()} characters: is it a CSV log?"
+            ) from None
+        raise UsageError(f"FILE: cannot read the header line of '{path}' as CSV ({exc})") from None
+    if any("\n" in n or "\r" in n for n in names):
+        raise UsageError(
+            f"FILE: the header line of '{path}' ends inside a quoted column name (a quote left "
+            "open, or a line break in a name); column names are one line"
+        )
     names = [n.strip() for n in names]
     if not names or all(n == "" for n in names):
         raise UsageError(f"FILE: '{path}' has no header line of column names")
+    _check_separator(path, names)
     return names
 
 
@@ -256,16 +295,21 @@ def _read_table(source: _Source, fmt: str, numeric: dict[str, str], group: str |
         )
     needed = list(dict.fromkeys([*numeric, *([group] if group else [])]))
     names = _header_names(source, fmt)
-    for col, option in [*numeric.items(), *([(group, "--group-by")] if group else [])]:
+    asked = [*numeric.items(), *([(group, "--group-by")] if group else [])]
+    for col, option in asked:
         if col not in names:
             raise UsageError(
                 f"{option}: column '{col}' is not in '{path}'; available: {_available(names)}"
             )
+    for col, option in asked:
+        _check_unique(path, names, col, option)
     try:
-        table = _read_columns(source, fmt, needed, numeric, group)
+        table = _read_columns(source, fmt, needed, numeric, group, names)
     except pa.ArrowInvalid as exc:
+        if fmt == "csv" and "invalid UTF8" in str(exc):
+            raise UsageError(f"FILE: '{path}' is neither Parquet nor UTF-8 CSV") from None
         if fmt == "csv" and "conversion error" in str(exc):
-            _diagnose_csv_numbers(source, numeric)
+            _diagnose_csv_numbers(source, numeric, names)
         raise UsageError(
             f"FILE: cannot read '{path}' as {fmt.upper() if fmt == 'csv' else 'Parquet'}: "
             f"{_first_line(exc)}"
@@ -283,6 +327,43 @@ def _read_table(source: _Source, fmt: str, numeric: dict[str, str], group: str |
     return table
 
 
+SEPARATORS = {";": "';'", "\t": "tabs", "|": "'|'"}  # what a log not comma-separated may use
+
+
+def _check_separator(path: Path, names: list[str]) -> None:
+    """Refuse a CSV whose header is one column holding another separator (a spreadsheet
+    export with ';', a tab-separated log), saying so: the audit reads commas only (and a
+    log of one column is never audited: it composes at least two)."""
+    if len(names) != 1:
+        return
+    for sep, said in SEPARATORS.items():
+        if sep in names[0]:
+            raise UsageError(
+                f"FILE: '{path}' seems to be separated by {said}, not commas: its header is "
+                f"the one column '{names[0]}'; the audit reads comma-separated CSV (write the "
+                "log with ',' between values and '.' as the decimal point)"
+            )
+
+
+def _check_unique(path: Path, names: list[str], col: str, option: str) -> None:
+    """Refuse a column the audit reads that the log holds more than once (which one?)."""
+    places = [i + 1 for i, n in enumerate(names) if n == col]
+    if len(places) > 1:
+        shown = ", ".join(str(i) for i in places[:5]) + (", ..." if len(places) > 5 else "")
+        raise UsageError(
+            f"{option}: column '{col}' appears {len(places)} times in '{path}' (columns "
+            f"{shown}): the audit cannot tell which one to read; rename the others"
+        )
+
+
+def _csv_read_options(names: list[str]):
+    """pyarrow reads the data under the header names as composim parsed them (stripped of
+    spaces, as the options' names are), skipping the header line."""
+    import pyarrow.csv as pacsv
+
+    return pacsv.ReadOptions(column_names=names, skip_rows=1)
+
+
 def _csv_null_values() -> list[str]:
     """pyarrow's spellings of a missing CSV value, less those of NaN: a literal 'nan' is
     read as NaN and counted as NaN, not as missing."""
@@ -291,7 +372,7 @@ def _csv_null_values() -> list[str]:
     return [v for v in pacsv.ConvertOptions().null_values if v.lower().lstrip("-") != "nan"]
 
 
-def _read_columns(source: _Source, fmt: str, needed: list[str], numeric, group: str | None):
+def _read_columns(source: _Source, fmt: str, needed: list[str], numeric, group, names):
     """The pyarrow table of the needed columns (CSV: numbers as float64, the group as text)."""
     import pyarrow as pa
 
@@ -306,26 +387,33 @@ def _read_columns(source: _Source, fmt: str, needed: list[str], numeric, group: 
         types[group] = pa.string()
     return pacsv.read_csv(
         source.arrow(),
+        read_options=_csv_read_options(names),
         convert_options=pacsv.ConvertOptions(
             include_columns=needed, column_types=types, null_values=_csv_null_values()
         ),
     )
 
 
-def _diagnose_csv_numbers(source: _Source, numeric: dict[str, str]) -> None:
+def _diagnose_csv_numbers(source: _Source, numeric: dict[str, str], names: list[str]) -> None:
     """Name the first non-numeric value of a numeric CSV column (the slow path of errors)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
-    table = pacsv.read_csv(
-        source.arrow(),
-        convert_options=pacsv.ConvertOptions(
-            include_columns=list(numeric),
-            column_types={c: pa.string() for c in numeric},
-            null_values=_csv_null_values(),
-            strings_can_be_null=True,
-        ),
-    )
+    try:
+        table = pacsv.read_csv(
+            source.arrow(),
+            read_options=_csv_read_options(names),
+            convert_options=pacsv.ConvertOptions(
+                include_columns=list(numeric),
+                column_types={c: pa.string() for c in numeric},
+                null_values=_csv_null_values(),
+                strings_can_be_null=True,
+            ),
+        )
+    except pa.ArrowInvalid as exc:  # bytes that are no text: no value to name
+        if "invalid UTF8" in str(exc):
+            raise UsageError(f"FILE: '{source.path}' is neither Parquet nor UTF-8 CSV") from None
+        return
     for col, option in numeric.items():
         found = _first_non_numeric(table.column(col).to_pylist())
         if found is not None:

@@ -2,20 +2,9 @@
 
 from __future__ import annotations
 
-import re
+from sim.errors import shown  # the one escaping function (re-exported for the audit)
 
-# What a terminal or an editor acts on instead of showing: C0 and C1 controls (escape
-# sequences, line breaks, tabs), DEL, the line and paragraph separators, the zero-width
-# characters that make two labels look alike, and the bidirectional controls that reorder
-# what is shown ("Trojan Source").
-_UNSHOWN = re.compile(r"[\x00-\x1f\x7f-\x9f\u061c\u200b-\u200f\u2028-\u202e\u2060-\u2069\ufeff]")
-
-
-def shown(text) -> str:
-    """`text` with every character a terminal would act on written as its Python escape
-    (``\\x1b``, ``\\n``, ``\\u202e``): text from a log (group labels, column names) is
-    displayed, never obeyed."""
-    return _UNSHOWN.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
+__all__ = ["ci_text", "format_p", "p_clause", "pct", "shown"]
 
 
 def format_p(p: float) -> str:

@@ -9,11 +9,12 @@ one part of `sim` that draws (through `viz`).
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sys
 import weakref
 
-from sim.errors import UsageError
+from sim.errors import UsageError, shown
 
 DESCRIPTION = "composim: a 2D robot simulator showing that marginal calibration does not compose"
 
@@ -76,16 +77,172 @@ def _check_paths(args) -> None:
             raise UsageError(f"{option}: '{shown}' is not a UTF-8 path") from None
 
 
-def _one_line(message: str) -> str:
-    """The message with line breaks and other control characters escaped (a value quoted in
-    it may hold them: `--rho=$'1\\n2'`, a name in a sweep file), so it stays one line."""
-    import re
+# Bounds of an error line: a value quoted in it (or a word of it) longer than VALUE_CHARS
+# shows its first KEPT_CHARS and its length, `'aaaa…' (102400 characters)`, and a line
+# longer than LINE_CHARS keeps its start and its end (a 10 MB string from a sweep file, a
+# 100 KB option value or a thousand long column names cannot make a 10 MB line).
+VALUE_CHARS = 300  # [characters, as shown] a longer value or word is cut
+KEPT_CHARS = 120  # [characters, as shown] of the start of a value that is cut
+LINE_CHARS = 2000  # [characters] longest message; a longer one keeps its start and end
+LINE_END_CHARS = 500  # [characters] of the end of a message that is cut
+_PIECES = re.compile(r"('[^']*'|\"[^\"]*\"|\s+)")  # quoted values, spaces, and words between
 
-    return re.sub(
-        r"[\x00-\x1f\x7f-\x9f\u2028\u2029]",
-        lambda m: m.group().encode("unicode_escape").decode("ascii"),
-        message,
-    )
+
+def _cut(text: str, quote: str = "") -> str:
+    """`text` escaped (`shown`) and quoted; beyond VALUE_CHARS its start and its length."""
+    if len(text) <= VALUE_CHARS and len(escaped := shown(text)) <= VALUE_CHARS:
+        return f"{quote}{escaped}{quote}"
+    head, width = [], 0
+    for ch in text:
+        ch = shown(ch)
+        if width + len(ch) > KEPT_CHARS:
+            break
+        head.append(ch)
+        width += len(ch)
+    return f"{quote}{''.join(head)}…{quote} ({len(text)} characters)"
+
+
+def _one_line(message: str) -> str:
+    """The message as one bounded line: line breaks and other control characters escaped
+    (a value quoted in it may hold them: `--rho=$'1\\n2'`, a name in a sweep file), every
+    long value cut to its start and its length, and the whole line to LINE_CHARS."""
+    pieces = []
+    for piece in _PIECES.split(str(message)):
+        if len(piece) >= 2 and piece[0] == piece[-1] and piece[0] in "'\"":
+            pieces.append(_cut(piece[1:-1], piece[0]))
+        elif piece:
+            pieces.append(_cut(piece))
+    line = "".join(pieces)
+    if len(line) <= LINE_CHARS:
+        return line
+    start, end = line[: LINE_CHARS - LINE_END_CHARS], line[-LINE_END_CHARS:]
+    return f"{start} … ({len(line) - len(start) - len(end)} characters left out) … {end}"
+
+
+class _Stream:
+    """sys.stdout or sys.stderr while main() runs: the stream's writes, and what composim
+    makes of a stream it cannot write.
+
+    Standard output holds the results: when it is closed (`>&-`), or a write to it fails
+    (a full disk: `> /dev/full`), the command ends with one line on stderr and exit status
+    2 (a closed pipe, `| head`, stays a quiet end, exit 0). Standard error holds lines for
+    people: when it is closed or cannot be written, they are dropped, as there is nowhere
+    to print them, and the exit status alone tells how the command ended.
+    """
+
+    def __init__(self, target, name: str) -> None:
+        self.target = target  # the stream, or None: closed at start-up
+        self.name = name  # "stdout" or "stderr"
+        self.discard = False  # stdout closed for a command that writes nothing there
+
+    def write(self, text: str) -> int:
+        if self.target is None or self.discard:
+            return self._failed(None, len(text))
+        try:
+            return self.target.write(text)
+        except BrokenPipeError as exc:
+            _quiet_exit_flush(self.target)
+            if self.name == "stderr":  # `2>&1 | head`: the run goes on, its lines dropped
+                return self._failed(exc, len(text))
+            raise
+        except OSError as exc:
+            return self._failed(exc, len(text))
+
+    def flush(self) -> None:
+        if self.target is not None and not self.discard:
+            try:
+                self.target.flush()
+            except BrokenPipeError as exc:
+                _quiet_exit_flush(self.target)
+                if self.name != "stderr":
+                    raise
+                self._failed(exc, 0)
+            except OSError as exc:
+                self._failed(exc, 0)
+
+    def _failed(self, exc: OSError | None, n: int) -> int:
+        if self.name == "stderr" or self.discard:
+            return n  # nowhere to print: dropped
+        if exc is None:
+            raise UsageError(STDOUT_CLOSED)
+        _quiet_exit_flush(self.target)
+        raise UsageError(f"cannot write the results to standard output ({exc.strerror})")
+
+    def isatty(self) -> bool:
+        return self.target is not None and not self.discard and self.target.isatty()
+
+    def __getattr__(self, name):  # encoding, fileno, buffer, ...: the stream's own
+        if self.target is None:
+            if name in ("encoding", "closed"):
+                return "utf-8" if name == "encoding" else False
+            raise AttributeError(name)
+        return getattr(self.target, name)
+
+
+STDOUT_CLOSED = (
+    "standard output is closed, and composim writes its results there; redirect it "
+    "(> FILE, or > /dev/null to discard them)"
+)
+
+
+def _quiet_exit_flush(stream) -> None:
+    """Point the stream's descriptor at /dev/null once a write to it failed: the bytes left
+    in its buffer then go nowhere when the interpreter flushes it at exit, instead of
+    failing again there ("Exception ignored ...", exit status 120)."""
+    try:
+        fd = stream.fileno()
+        null = os.open(os.devnull, os.O_WRONLY)
+    except (OSError, ValueError, AttributeError):  # not a file (a test's buffer)
+        return
+    try:
+        os.dup2(null, fd)
+    except OSError:
+        pass
+    finally:
+        os.close(null)
+
+
+def _fill_closed_descriptors() -> None:
+    """Open /dev/null on each of the descriptors 0, 1 and 2 that is closed (`2>&-`), so
+    that no file composim opens later (a run directory's file, its lock) takes one of
+    them and receives what a library, a worker process or the interpreter writes to
+    standard error."""
+    for fd, mode in ((0, os.O_RDONLY), (1, os.O_WRONLY), (2, os.O_WRONLY)):
+        try:
+            os.fstat(fd)
+            continue
+        except OSError:
+            pass
+        try:
+            null = os.open(os.devnull, mode)
+        except OSError:
+            return
+        if null != fd:
+            os.dup2(null, fd)
+            os.close(null)
+
+
+def _wrap_streams() -> tuple:
+    """Install the _Stream wrappers of sys.stdout and sys.stderr; returns the originals."""
+    original = (sys.stdout, sys.stderr)
+    if None in (sys.stdin, sys.stdout, sys.stderr):  # closed at start-up: Python sets None
+        _fill_closed_descriptors()
+    sys.stdout, sys.stderr = _Stream(sys.stdout, "stdout"), _Stream(sys.stderr, "stderr")
+    return original
+
+
+def _unwrap_streams(original: tuple) -> None:
+    """Put back the streams main() found (only where its wrappers are still in place)."""
+    if isinstance(sys.stdout, _Stream):
+        sys.stdout = original[0]
+    if isinstance(sys.stderr, _Stream):
+        sys.stderr = original[1]
+
+
+def _writes_results(args) -> bool:
+    """Whether the command writes its results on stdout (`paper` and `audit --example`
+    write only files and lines for people)."""
+    return not (args.command == "paper" or (args.command == "audit" and args.example is not None))
 
 
 class Interrupted(KeyboardInterrupt):
@@ -216,11 +373,13 @@ def main(argv: list[str] | None = None) -> int:
     line, at whatever moment the signal comes), 1 on an internal failure (a bug: with its
     traceback).
     """
-    previous = _install_handlers()  # first: every later moment is covered
+    streams = _wrap_streams()  # a few attribute lookups: before the handlers, so that
+    previous = _install_handlers()  # every later moment is covered, and can print
     try:
         status = _main(argv)
     except BaseException as exc:  # an interrupt during the handling of another exception
         if _received is None and not isinstance(exc, KeyboardInterrupt):
+            _unwrap_streams(streams)
             raise
         status = _interrupted(exc)
     if _received is not None:  # the process is ending: keep the handlers and the silence
@@ -228,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     if previous is not None:
         for s, handler in previous.items():
             signal.signal(s, handler)
+    _unwrap_streams(streams)
     return status
 
 
@@ -239,7 +399,13 @@ def _main(argv: list[str] | None) -> int:
             parser.print_help(sys.stderr)
             return 2
         _check_paths(args)
+        out = sys.stdout
+        if isinstance(out, _Stream) and out.target is None:  # closed at start-up
+            if _writes_results(args):
+                raise UsageError(STDOUT_CLOSED)
+            out.discard = True  # what a library might print there goes nowhere
         status = _command(args.command)(args)
+        sys.stdout.flush()  # a write that fails (a full disk) fails here, not at exit
     except KeyboardInterrupt as exc:
         return _interrupted(exc)
     except BaseException as exc:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
 
-from sim.errors import UsageError
+from sim.errors import UsageError, shown
 from sim.io.formats import Column, to_csv, to_json, to_table
 from sim.options import OptionTable, read_all
 
@@ -15,8 +14,12 @@ FORMATS = ("table", "json", "csv")
 
 
 def log(message: str) -> None:
-    """A line for people on stderr (stdout holds results)."""
-    print(message, file=sys.stderr, flush=True)
+    """A line for people on stderr (stdout holds results).
+
+    The line is escaped (`shown`): a path or a name in it that holds a line break or an
+    escape sequence stays on the line, and the terminal shows it instead of obeying it.
+    """
+    print(shown(message), file=sys.stderr, flush=True)
 
 
 def check_format(args) -> str:
@@ -48,7 +51,9 @@ def rrd_path(args) -> Path | None:
     """The checked --rrd path (refused before any work), or None.
 
     With --force an existing recording is replaced; never a link, a device, a FIFO, or a
-    file that is not a Rerun recording (`sim.io.ownership.check_output_file`).
+    file that is not a Rerun recording; and a path the system cannot write (a name too
+    long, a loop of links, a folder that is a file or not writable) is refused in one line
+    (`sim.io.ownership.check_output_file`).
     """
     if getattr(args, "rrd", None) is None:
         return None
@@ -58,19 +63,7 @@ def rrd_path(args) -> Path | None:
     check_output_file(
         path, force=args.force, what="recording", option="--rrd", signature=RERUN_SIGNATURE
     )
-    check_writable_place("--rrd", path)
     return path
-
-
-def check_writable_place(option: str, path: Path) -> None:
-    """Refuse, before any work, a file whose directory cannot be created or written."""
-    parent = path.absolute().parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise UsageError(f"{option}: cannot write '{path}': '{parent}' is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{option}: cannot write '{path}': '{parent}' is not writable")
 
 
 def open_run(args, command: str, config: dict):

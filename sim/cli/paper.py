@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from sim import options as opt
+from sim.errors import shown
 from sim.experiments import parameters
 from sim.experiments.extensions import EXTENSIONS_DIR
 from sim.experiments.paper import PaperConfig, PaperRun, compute, timed
@@ -22,7 +23,11 @@ from sim.parallel.pool import abandon, worker_pool
 
 
 class StageLog:
-    """One line per stage on stderr with its wall time; `\\r` updates only on a TTY."""
+    """One line per stage on stderr with its wall time; `\\r` updates only on a TTY.
+
+    What the lines quote (a path, a file name) is escaped (`shown`): it stays on its line
+    and reaches the terminal as text, never as an escape sequence.
+    """
 
     def __init__(self, stream=None, quiet: bool = False) -> None:
         self.stream = sys.stderr if stream is None else stream
@@ -31,22 +36,22 @@ class StageLog:
 
     def start(self, stage: str) -> None:
         if not self.quiet and self.tty:
-            print(f"\rpaper: {stage} ...", end="", file=self.stream, flush=True)
+            print(f"\rpaper: {shown(stage)} ...", end="", file=self.stream, flush=True)
 
     def done(self, stage: str, seconds: float, detail: str = "") -> None:
         if self.quiet:
             return
         line = f"paper: {stage:<12} {seconds:6.2f} s" + (f"  {detail}" if detail else "")
         prefix = "\r\033[K" if self.tty else ""
-        print(prefix + line, file=self.stream, flush=True)
+        print(prefix + shown(line), file=self.stream, flush=True)
 
     def note(self, message: str) -> None:
         if not self.quiet:
-            print(f"paper: {message}", file=self.stream, flush=True)
+            print(f"paper: {shown(message)}", file=self.stream, flush=True)
 
     def warn(self, message: str) -> None:
         """Shown even with --quiet: something the user asked for was not produced."""
-        print(f"paper: warning: {message}", file=self.stream, flush=True)
+        print(f"paper: warning: {shown(message)}", file=self.stream, flush=True)
 
 
 def summary_rows(results: dict) -> list[dict]:
