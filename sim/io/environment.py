@@ -22,6 +22,7 @@ def environment() -> dict:
         "python": platform.python_version(),
         "implementation": sys.implementation.name,
         "machine": platform.machine(),
+        "libc": " ".join(platform.libc_ver()).strip() or None,  # its libm computes too
         "packages": {name: _version(name) for name in PACKAGES},
         "numpy_simd_found": _simd_found(),
         "blas": blas_kernels(),

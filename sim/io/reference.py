@@ -103,21 +103,32 @@ class Comparison:
         """Whether the cross-machine promise holds (the byte promise implies it)."""
         return not self.beyond_tolerance
 
+    @property
+    def ok(self) -> bool:
+        """Whether the promise that applies holds: byte-identical in the reference's own
+        environment, within tolerance in any other."""
+        return self.identical or (self.holds and not self.same_environment)
+
     def summary(self) -> list[str]:
         """The checker's report: one line when the promise holds, else one per number."""
         where = _shown(self.reference)
         if self.identical:
             return [f"byte-identical to the reference {where} ({len(RESULTS_FILES)} files)"]
         largest = self.largest
-        if self.holds and largest is not None:
-            return [
+        if self.holds and largest is None:  # equal values written otherwise (not composim's)
+            return [f"equal in value to the reference {where}, not byte for byte"]
+        if self.holds:
+            line = (
                 f"within tolerance of the reference {where}: {len(self.differences)} of "
                 f"{self.numbers} numbers differ, largest relative difference "
                 f"{largest.relative:.2g} at {largest.place} (tolerance {RELATIVE_TOLERANCE:g})"
-                + self._why()
-            ]
-        if self.holds:  # equal values written differently (not made by composim)
-            return [f"equal in value to the reference {where}, not byte for byte"]
+            )
+            if self.same_environment:
+                return [
+                    line + "; but not byte-identical in the reference's own environment, "
+                    "where it must be: a change moved these numbers"
+                ]
+            return [line + self._why()]
         beyond = self.beyond_tolerance
         return [
             f"beyond tolerance of the reference {where}: {len(beyond)} of {self.numbers} "
@@ -132,8 +143,9 @@ class Comparison:
             return ""
         ours, theirs = _computing(ours), _computing(theirs)
         changed = []
-        if ours["python"] != theirs["python"]:
-            changed.append(f"Python {theirs['python']} -> {ours['python']}")
+        for key, label in (("python", "Python"), ("libc", "libc")):
+            if ours[key] != theirs[key]:
+                changed.append(f"{label} {theirs[key]} -> {ours[key]}")
         packages_ours, packages_theirs = ours["packages"] or {}, theirs["packages"] or {}
         for name in sorted(set(packages_ours) | set(packages_theirs)):
             a, b = packages_theirs.get(name), packages_ours.get(name)
@@ -164,7 +176,9 @@ def compare_run(run_dir: Path, reference: Path | None = None) -> Comparison:
     """
     run_dir = Path(run_dir)
     if reference is None:
-        protocol = json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
+        protocol = _load_json("results.json", (run_dir / "results.json").read_bytes())
+        if not isinstance(protocol, dict):
+            raise ValueError("results.json: not a results document (not a JSON object)")
         reference = reference_for(protocol.get("protocol", "paper"))
     reference = Path(reference)
     identical, numbers, differences = True, 0, []
@@ -232,8 +246,9 @@ def _difference(place: str, a, b) -> Difference | None:
     """The difference of one value pair; None when they are equal (floats: any amount
     within the absolute floor is equal)."""
     if isinstance(a, float) and isinstance(b, float):
-        rel = relative_difference(a, b)
-        return None if rel == 0.0 else Difference(place, a, b, rel)
+        if a == b or (math.isnan(a) and math.isnan(b)):
+            return None
+        return Difference(place, a, b, relative_difference(a, b))  # 0 within the floor
     if type(a) is type(b) and a == b:
         return None
     return Difference(place, a, b, math.inf)  # integers, text, null and shapes: exact
@@ -242,18 +257,20 @@ def _difference(place: str, a, b) -> Difference | None:
 def _load_json(name: str, data: bytes):
     try:
         return json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, ValueError) as exc:  # also an integer of 4,300+ digits
         raise ValueError(f"{name}: not a results document ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{name}: not a results document (nested too deeply)") from None
 
 
 def _json_pairs(a, b, place: str) -> Iterator[tuple[str, object, object]]:
     """Every leaf of two JSON trees, paired by place; a shape mismatch is one leaf."""
     if isinstance(a, dict) and isinstance(b, dict):
-        if list(a) != list(b):
-            yield (place or "(top)") + " keys", sorted(a), sorted(b)
-            return
+        if list(a) != list(b):  # other keys, or the same in another order: named, then the
+            yield (place or "(top)") + " keys", list(a), list(b)  # shared ones compared
         for key in b:
-            yield from _json_pairs(a[key], b[key], f"{place}.{key}" if place else key)
+            if key in a:
+                yield from _json_pairs(a[key], b[key], f"{place}.{key}" if place else key)
     elif isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             yield f"{place} length", len(a), len(b)
@@ -282,7 +299,7 @@ def _csv_pairs(name: str, a: list[list[str]], b: list[list[str]]):
         yield f"{name} lines", len(a), len(b)
         return
     for line, (ra, rb) in enumerate(zip(a[1:], b[1:], strict=True), start=2):
-        if len(ra) != len(rb):
+        if not len(ra) == len(rb) == len(header):
             yield f"{name}:{line} cells", len(ra), len(rb)
             continue
         for column, x, y in zip(header, ra, rb, strict=True):
@@ -326,6 +343,7 @@ def _computing(environment: dict) -> dict:
     blas = environment.get("blas") or []
     return {
         "python": environment.get("python"),
+        "libc": environment.get("libc"),
         "packages": environment.get("packages"),
         "numpy_simd_found": environment.get("numpy_simd_found"),
         "blas": sorted(

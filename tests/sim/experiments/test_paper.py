@@ -503,8 +503,7 @@ def test_quick_run_results_are_pinned(quick_run):
     assert comparison.reference == ROOT / "runs" / "reference" / "quick"
     assert comparison.environment is not None  # the manifest records it
     assert comparison.holds, "\n".join(comparison.summary())
-    if comparison.same_environment:
-        assert comparison.identical, "\n".join(comparison.summary())
+    assert comparison.ok, "\n".join(comparison.summary())  # bytes, in its own environment
 
 
 OTHER_KERNEL = "Prescott"  # an OpenBLAS kernel every x86-64 CPU runs (SSE3)

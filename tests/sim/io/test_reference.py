@@ -71,7 +71,39 @@ def test_a_float_moved_within_tolerance_is_named_as_the_largest_difference(run, 
     assert c.largest.relative == pytest.approx(abs(1 - factor), rel=1e-3)
     (line,) = c.summary()
     assert line.startswith("within tolerance") and "extensions.dependence[3].ece" in line
-    assert "same environment" in line
+    # ... in the reference's own environment, where the bytes must agree: not ok
+    assert c.same_environment and not c.ok and "not byte-identical" in line
+
+
+def test_keys_in_another_order_are_named_and_every_value_still_compared(run):
+    def edit(doc):
+        row = doc["closedloop"]["rows"][0]
+        moved = {k: row[k] for k in reversed(list(row))}
+        moved["mean_stop_steps"] *= 1.5
+        doc["closedloop"]["rows"][0] = moved
+
+    edit_json(run / "results.json", edit)
+    places = [d.place for d in compare_run(run).beyond_tolerance]
+    assert "closedloop.rows[0] keys" in places
+    assert "closedloop.rows[0].mean_stop_steps" in places
+
+
+def test_a_csv_row_longer_than_its_header_is_named(run):
+    path = run / "table1.csv"
+    lines = path.read_text().splitlines()
+    lines[1] += ",1.0"
+    path.write_text("\n".join(lines) + "\n")
+    assert [d.place for d in compare_run(run).beyond_tolerance] == ["table1.csv:2 cells"]
+
+
+def test_a_difference_within_the_absolute_floor_is_reported_not_hidden(run):
+    def edit(doc):
+        doc["openloop"][0]["nll"] += ABSOLUTE_TOLERANCE / 4
+
+    edit_json(run / "results.json", edit)
+    c = compare_run(run)
+    assert c.holds and [d.relative for d in c.differences] == [0.0]
+    assert c.summary()[0].startswith("within tolerance")
 
 
 def test_a_float_beyond_tolerance_is_named_with_both_values(run):
@@ -145,6 +177,7 @@ def test_another_environment_is_named(run):
     edit_json(run / "results.json", lambda d: d["openloop"][0].update(nll=d["openloop"][0]["nll"]))
     c = compare_run(run)
     assert not c.same_environment
+    assert c.ok  # equal values: nothing to say
     edit_json(
         run / "results.json",
         lambda d: d["openloop"][0].update(nll=d["openloop"][0]["nll"] * (1 + 1e-9)),
@@ -167,8 +200,14 @@ def test_cli_reports_each_promise_and_exits_by_it(run, cli_here):
         run / "results.json",
         lambda d: d["openloop"][0].update(nll=d["openloop"][0]["nll"] * (1 + 1e-9)),
     )
-    status, out, err = cli_here("check", run)
+    status, out, err = cli_here("check", run)  # the reference's environment: bytes must agree
+    assert status == 1 and "within tolerance" in out and "not byte-identical" in out
+    manifest = json.loads((run / "manifest.json").read_text())
+    manifest["environment"]["blas"][0]["architecture"] = "Prescott"
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    status, out, err = cli_here("check", run)  # another environment: within tolerance holds
     assert status == 0 and "within tolerance" in out and "openloop[0].nll" in out
+    assert "Prescott" in out
     edit_json(run / "results.json", lambda d: d["openloop"][0].update(nll=1.0))
     status, out, err = cli_here("check", run)
     assert status == 1 and "beyond tolerance" in out and "openloop[0].nll: run 1.0" in out
@@ -184,6 +223,9 @@ def test_cli_bad_input_is_one_line(run, tmp_path, cli_here):
     (run / "extensions" / "temporal.csv").unlink()
     status, out, err = cli_here("check", run)
     assert status == 2 and not out and err.count("\n") == 1 and "temporal.csv" in err, err
+    assert "RUN" in err
+    status, out, err = cli_here("check", REFERENCE, "--reference", run)
+    assert status == 2 and "the reference" in err and "temporal.csv" in err, err
     (run / "results.json").write_text("{")
     status, out, err = cli_here("check", run)
     assert status == 2 and not out and err.count("\n") == 1, err
