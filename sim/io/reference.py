@@ -45,8 +45,8 @@ RESULTS_FILES = (
 # below any number's Monte Carlo error (1e-3 relative and more) and below one sample of a
 # coverage or rate (1 / 300,000 = 3e-6), so that a count that flips is caught.
 RELATIVE_TOLERANCE = 1e-7
-# Below this magnitude two floats are equal whatever their ratio (a sum that is 0 on one
-# machine may be 1e-17 on another).
+# Two floats this close are within tolerance whatever their ratio (a sum that is 0 on one
+# machine may be 1e-17 on another); the difference is still reported, as relative 0.
 ABSOLUTE_TOLERANCE = 1e-12
 
 
@@ -202,7 +202,8 @@ def compare_run(run_dir: Path, reference: Path | None = None) -> Comparison:
 
 
 def relative_difference(a: float, b: float) -> float:
-    """|a - b| relative to the larger magnitude; 0 when both are within the absolute floor."""
+    """|a - b| relative to the larger magnitude; 0 when the two are within the absolute
+    floor of each other."""
     if a == b or (math.isnan(a) and math.isnan(b)):
         return 0.0
     if not (math.isfinite(a) and math.isfinite(b)):
