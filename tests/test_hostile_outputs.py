@@ -775,3 +775,31 @@ def test_a_check_path_the_system_refuses_is_one_line(option, place, tmp_path, cl
     status, out, err = cli_here(*argv)
     assert_one_error_line(status, err, option, PLACES[place][1])
     assert out == ""
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda m: m["files"].update({"../x": None}), "lists '../x', not a file name"),
+        (lambda m: m["files"].update({"summary.csv": "abc"}), "'abc' as the SHA-256"),
+        (lambda m: m.pop("version"), "no 'version' str"),
+        (lambda m: m.update(status="done"), "status is not one of"),
+        (None, "is not valid JSON"),
+    ],
+)
+def test_a_damaged_manifest_is_named_in_the_refusal(tmp_path, cli_here, edit, words):
+    """A directory refused as not composim's says what of its manifest is wrong."""
+    out = tmp_path / "r"
+    status, _, err = cli_here("closedloop", "--trials", "50", "--out", out)
+    assert status == 0, err
+    path = out / "manifest.json"
+    if edit is None:
+        path.write_text("{")
+    else:
+        manifest = json.loads(path.read_text())
+        edit(manifest)
+        path.write_text(json.dumps(manifest))
+    status, _, err = cli_here("closedloop", "--trials", "50", "--out", out, "--force")
+    assert status == 2 and err.count("\n") == 1, err
+    assert "not a composim run" in err and words in err, err
+    assert path.exists()  # refused: nothing removed

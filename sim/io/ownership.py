@@ -351,6 +351,39 @@ def read_manifest(path: Path) -> dict | None:
     return manifest if _composims(manifest) else None
 
 
+def manifest_problem(path: Path) -> str:
+    """Why a directory's manifest.json is not composim's, for a refusal's message (the
+    first reason `read_manifest` finds)."""
+    target = Path(path) / MANIFEST
+    if not os.path.lexists(target):
+        return "it has no manifest.json"
+    data = read_regular(target, MANIFEST_MAX_BYTES)
+    if data is None:
+        return (
+            "its manifest.json is not a regular file it can read of at most "
+            f"{MANIFEST_MAX_BYTES >> 20} MiB"
+        )
+    try:
+        m = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return "its manifest.json is not valid JSON"
+    if not isinstance(m, dict):
+        return "its manifest.json is not a JSON object"
+    kinds = {"version": str, "command": str, "argv": list, "start_time": str}
+    kinds |= {"timings_s": dict, "files": dict}
+    for key, kind in kinds.items():
+        if not isinstance(m.get(key), kind):
+            return f"its manifest.json has no '{key}' {kind.__name__} of composim's"
+    if m.get("status") not in STATUSES:
+        return f"its manifest.json's status is not one of {', '.join(STATUSES)}"
+    for name, h in m["files"].items():
+        if not _member_name(name):
+            return f"its manifest.json lists {name!r}, not a file name inside the directory"
+        if not (h is None or (isinstance(h, str) and _SHA256.fullmatch(h))):
+            return f"its manifest.json gives {str(h)!r} as the SHA-256 of {name!r}"
+    return "its manifest.json is not composim's"
+
+
 def _composims(m) -> bool:
     """Whether a parsed manifest has composim's keys, each of its type."""
     if not isinstance(m, dict):
@@ -556,8 +589,8 @@ def plan_replacement(path: Path, option: str = "--out", *, check_hashes: bool = 
     manifest = read_manifest(path)
     if manifest is None:
         raise UsageError(
-            f"{option} '{path}' is a directory that is not a composim run (no composim "
-            "manifest.json): refusing to replace it, even with --force"
+            f"{option} '{path}' is a directory that is not a composim run "
+            f"({manifest_problem(path)}): refusing to replace it, even with --force"
         )
     members = _Members(path, manifest)
     files, dirs = [], []

@@ -28,6 +28,7 @@ from sim.io.ownership import (
     MANIFEST,
     PATH_MAX,
     check_regular_target,
+    manifest_problem,
     plan_replacement,
     read_manifest,
     remove,
@@ -255,7 +256,7 @@ def lock_existing_run(path: Path, option: str = "--resume") -> RunLock:
     """
     if read_manifest(path) is None:  # no lock file is made in someone else's directory
         raise UsageError(
-            f"{option}: '{path}' is not a composim run directory (no composim manifest.json)"
+            f"{option}: '{path}' is not a composim run directory ({manifest_problem(path)})"
         )
     return RunLock(Path(path), option)
 
