@@ -691,17 +691,23 @@ OUT_PLACES = {
 }
 
 
+def run_command(command: str, d: Path) -> list:
+    """The arguments of a small run of `command` that writes a run directory (a sweep
+    reads `d/s.toml`)."""
+    return {
+        "closedloop": ["closedloop", "--trials=20"],
+        "sweep": ["sweep", d / "s.toml"],
+        "paper": ["paper", "--quick"],
+    }[command]
+
+
 @pytest.mark.parametrize("place", list(OUT_PLACES))
 @pytest.mark.parametrize("command", ["closedloop", "sweep", "paper"])
 def test_an_out_path_the_system_refuses_is_one_line(command, place, tmp_path, cli_here):
     out = OUT_PLACES[place](tmp_path)
     (tmp_path / "s.toml").write_text(SWEEP)
     before = snapshot(tmp_path)
-    argv = {
-        "closedloop": ["closedloop", "--trials=20"],
-        "sweep": ["sweep", tmp_path / "s.toml"],
-        "paper": ["paper", "--quick"],
-    }[command]
+    argv = run_command(command, tmp_path)
     status, stdout, err = cli_here(*argv, "--out", out)
     assert_one_error_line(status, err, "--out")
     assert stdout == ""
@@ -740,11 +746,7 @@ def test_an_out_that_force_would_not_replace_says_why_at_once(command, target, t
     out = make(tmp_path)
     (tmp_path / "s.toml").write_text(SWEEP)
     before = snapshot(tmp_path)
-    argv = {
-        "closedloop": ["closedloop", "--trials=20"],
-        "sweep": ["sweep", tmp_path / "s.toml"],
-        "paper": ["paper", "--quick"],
-    }[command]
+    argv = run_command(command, tmp_path)
     for force in ([], ["--force"]):
         status, _, err = cli_here(*argv, "--out", out, *force)
         assert_one_error_line(status, err, "--out", reason, "even with --force")

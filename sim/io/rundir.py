@@ -311,7 +311,6 @@ class RunDirectory:
             "end_time": None,
             "timings_s": {},
             "files": {},
-            "environment": environment(),
         }
         self._write_manifest()
         self._creating = False  # the manifest is in: an interrupted run is one from now on
@@ -410,7 +409,8 @@ class RunDirectory:
     def finish(self) -> None:
         """Hash every file, mark the run complete, and give up the directory's lock."""
         self.manifest["files"] = {n: sha256(member_path(self.path, n)) for n in self.files}
-        self.manifest["environment"] = environment()  # every BLAS the run loaded, by now
+        # once, at the end: by then every BLAS library the run used is loaded
+        self.manifest["environment"] = environment()
         self.manifest["end_time"] = _now()
         self.manifest["status"] = "complete"
         self._write_manifest()

@@ -169,7 +169,8 @@ def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str 
 def moves_to_goal(scenario) -> int | None:
     """Moves the robot needs from its start to the goal, as the engines move it (the same
     float additions, `sim.engines.compiled.robot_positions`), or None when max_steps moves
-    do not reach it (then every trial times out)."""
+    do not reach it (then every trial times out). At least 1: a scenario's goal lies
+    ahead of its start (`CrossingScenario`)."""
     x, step = float(scenario.robot_start_x), scenario.step_length
     for moves in range(scenario.max_steps + 1):
         if scenario.reached_goal(x):
@@ -244,11 +245,6 @@ def check_totals(totals, trials: int, scenario) -> str | None:
         )
     moves = moves_to_goal(scenario)
     timeouts, arrivals = t.timeouts, n - t.timeouts
-    if moves == 0:  # the robot starts at the goal: every trial ends after its first step
-        if timeouts or t.steps_sum != n or t.steps_sq_sum != n:
-            return f"totals: the robot starts at the goal, so each of {n} trials takes 1 step"
-        why = _sums_problem(t.stop_steps_sum, t.stop_steps_sq_sum, n, 0, 1)
-        return None if why is None else f"totals: stop steps of {n} one-step trials with {why}"
     if moves is None:  # the goal is beyond max_steps moves
         if arrivals:
             return (
