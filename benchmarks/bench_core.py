@@ -19,13 +19,17 @@ import time
 import numpy as np
 
 from estimators.laws import make_error_law
-from sim.engines import run_batch, run_world_batch
+from sim.engines import EngineModel, run_batch, run_world_batch
 from sim.experiments.calibration import CalibrationStudyConfig, run_calibration_study
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.model.deployment import Condition
 from sim.model.scenario import PAPER_SCENARIO
 
-KW = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
+KW = dict(
+    model=EngineModel(
+        seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO
+    )
+)
 RHO = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
 PAPER = ("independence", "empirical", "oracle", "robust")
 
@@ -42,11 +46,11 @@ def best_of(fn, repeat: int = 3) -> float:
 def peak_memory_mb(trials: int) -> float:
     code = (
         "import resource\n"
-        "from sim.engines import run_batch\n"
+        "from sim.engines import EngineModel, run_batch\n"
         "from sim.model.deployment import Condition\n"
         "from sim.model.scenario import PAPER_SCENARIO\n"
-        f"run_batch([Condition(0.9, 'oracle', 0.05)], {trials}, seed=1, sigma_p=0.3, sigma_v=0.2,"
-        " radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)\n"
+        f"run_batch([Condition(0.9, 'oracle', 0.05)], {trials}, model=EngineModel(seed=1,"
+        " sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO))\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

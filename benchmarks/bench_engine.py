@@ -24,13 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.engines import run_batch
+from sim.engines import EngineModel, run_batch
 from sim.engines.compiled import available_threads
 from sim.model.deployment import Condition
 from sim.model.randomness import TRIAL_BLOCK, TrialDraws
 from sim.model.scenario import PAPER_SCENARIO
 
-KW = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
+MODEL = EngineModel(
+    seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO
+)
 RHO = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
 PAPER = ("independence", "empirical", "oracle", "robust")
 TABLE = [Condition(r, i, 0.05) for r in RHO for i in PAPER]
@@ -45,13 +47,13 @@ def timed(fn):
 
 def run(conditions, engine: str, threads: int):
     os.environ["COMPOSIM_THREADS"] = str(threads)
-    return run_batch(conditions, 30_000, engine=engine, **KW)
+    return run_batch(conditions, 30_000, model=MODEL, engine=engine)
 
 
 def draws_only(steps: list[int], fill=None) -> None:
     """Draw each block's normals up to the steps its trials needed (what any path draws),
     with NumPy's Generator or with `fill`."""
-    draws = TrialDraws(KW["seed"], 0, 30_000, PAPER_SCENARIO)
+    draws = TrialDraws(MODEL.seed, 0, 30_000, PAPER_SCENARIO)
     for block, needed in zip(draws.blocks, steps, strict=True):
         block.upto(needed, fill)
     draws.release()

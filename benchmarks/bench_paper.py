@@ -46,7 +46,13 @@ import sim.engines.run as run
 from sim.engines import run_batch
 from sim.model.deployment import Condition
 from sim.model.scenario import PAPER_SCENARIO
-KW = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
+MODEL = dict(seed=20260719, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000)
+MODEL.update(scenario=PAPER_SCENARIO)
+try:  # a checkout whose engines take one EngineModel, else one that takes its fields
+    from sim.engines import EngineModel
+    KW = dict(model=EngineModel(**MODEL))
+except ImportError:
+    KW = MODEL
 engine = "compiled" if "compiled" in getattr(run, "BATCH_PATHS", ()) else "batch"
 rho = (-0.9, -0.6, -0.3, 0.0, 0.3, 0.6, 0.9)
 names = ("independence", "empirical", "oracle", "robust")

@@ -292,6 +292,8 @@ PLAUSIBLE = {
     "reps": st.integers(0, 3),
     "tolerance": st.floats(0, 1),
     "test_samples": st.integers(0, 100),
+    "scene": st.sampled_from(["", "crossing", "two-lanes", "nowhere", "diagonal"]),
+    "combine": st.sampled_from(["product", "union", "max", "sum"]),
     "unknown": toml_junk,
 }
 SMALL_SIZES = {

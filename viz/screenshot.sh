@@ -1,10 +1,16 @@
 #!/usr/bin/env bash
-# `make screenshot`: render composim's recordings headless in the real viewer, at 1600x900.
+# `make screenshot`: render composim's recordings headless in the real viewer, at 1600x900
+# (SIZE) and, for the trials, at 1280x720 (SMALL) too: the layout holds from one to the other.
 #
 #   docs/trial_start.png, docs/trial.png, docs/trial_end.png
 #       trial K (default 40) at rho = +0.9, all the paper's interfaces, at its first step,
 #       at the step whose move collided (independence collides, the oracle does not) and
-#       at its end;
+#       at its end; the interfaces differ in stop steps (21 to 29);
+#   docs/trial_timeout.png
+#       trial 744 at rho = -0.9, alpha 0.001, at most 45 steps, all six interfaces: four
+#       time out, two collide, at step 25;
+#   docs/trial_1280x720.png, docs/trial_timeout_1280x720.png
+#       the same two pictures in a 1280x720 window;
 #   docs/closedloop.png, docs/openloop.png, docs/sensitivity.png
 #       the recordings of `composim paper --quick`, each on its default tab.
 #
@@ -13,7 +19,7 @@
 #   composim closedloop --trials 3000 --rho=0.9 --interface independence,oracle --out DIR
 # and the trials.parquet it writes.
 #
-# usage: bash viz/screenshot.sh [K] [OUT_DIR]             (env: SIZE=WxH, MODE=xvfb|headless)
+# usage: bash viz/screenshot.sh [K] [OUT_DIR]   (env: SIZE=WxH, SMALL=WxH, MODE=xvfb|headless)
 # One viewer (its server on 127.0.0.1 only) opens each file in turn; a small client
 # (rerun.experimental.ViewerClient) moves its time cursor and takes each screenshot once
 # the file has loaded. MODE=headless runs the viewer without a window (no X server).
@@ -23,6 +29,7 @@ cd "$(dirname "$0")/.."
 K=${1:-40}
 OUT=${2:-docs}
 SIZE=${SIZE:-1600x900}
+SMALL=${SMALL:-1280x720}
 MODE=${MODE:-$(command -v xvfb-run >/dev/null && echo xvfb || echo headless)}
 BIN=${BIN:-.venv/bin}
 WORK=$(mktemp -d)
@@ -33,6 +40,9 @@ fi
 mkdir -p "$OUT"
 
 "$BIN/composim" trial --rho 0.9 --interface paper --index "$K" --rrd "$WORK/trial.rrd" >/dev/null
+"$BIN/composim" trial --rho=-0.9 --alpha 0.001 --max-steps 45 --index 744 \
+  --interface independence,empirical,oracle,robust,conformal,budget:0.5 \
+  --rrd "$WORK/timeout.rrd" >/dev/null
 "$BIN/composim" paper --quick --quiet --out "$WORK/paper" >/dev/null
 R=$WORK/paper/recordings
 
@@ -51,7 +61,7 @@ from rerun.experimental import ViewerClient
 
 from viz.recordings.readback import RecordingData
 
-rerun, size, mode, work, k, out, r = sys.argv[1:8]
+rerun, size, mode, work, k, out, r, which = sys.argv[1:9]
 
 
 def free_port() -> int:
@@ -70,14 +80,22 @@ def trial_steps(path: str) -> dict[str, int]:
 
 
 steps = trial_steps(f"{work}/trial.rrd")
-shots = [
-    (f"{work}/trial.rrd", steps["start"], f"{out}/trial_start.png"),
-    (f"{work}/trial.rrd", steps["collision"], f"{out}/trial.png"),
-    (f"{work}/trial.rrd", steps["end"], f"{out}/trial_end.png"),
-    (f"{r}/closedloop.rrd", None, f"{out}/closedloop.png"),
-    (f"{r}/openloop.rrd", None, f"{out}/openloop.png"),
-    (f"{r}/sensitivity.rrd", None, f"{out}/sensitivity.png"),
-]
+timeout = trial_steps(f"{work}/timeout.rrd")
+if which == "small":
+    shots = [
+        (f"{work}/trial.rrd", steps["collision"], f"{out}/trial_{size}.png"),
+        (f"{work}/timeout.rrd", timeout["collision"], f"{out}/trial_timeout_{size}.png"),
+    ]
+else:
+    shots = [
+        (f"{work}/trial.rrd", steps["start"], f"{out}/trial_start.png"),
+        (f"{work}/trial.rrd", steps["collision"], f"{out}/trial.png"),
+        (f"{work}/trial.rrd", steps["end"], f"{out}/trial_end.png"),
+        (f"{work}/timeout.rrd", timeout["end"], f"{out}/trial_timeout.png"),
+        (f"{r}/closedloop.rrd", None, f"{out}/closedloop.png"),
+        (f"{r}/openloop.rrd", None, f"{out}/openloop.png"),
+        (f"{r}/sensitivity.rrd", None, f"{out}/sensitivity.png"),
+    ]
 port = free_port()
 command = [rerun, "--bind", "127.0.0.1", "--port", str(port), "--window-size", size]
 if mode == "headless":
@@ -123,11 +141,15 @@ finally:
     viewer.wait(timeout=20)
 PY
 
-ARGS=("$BIN/rerun" "$SIZE" "$MODE" "$WORK" "$K" "$OUT" "$R")
-if [ "$MODE" = xvfb ]; then
-  # a screen much larger than the window: the pointer (at the screen's centre) stays
-  # outside it, so no hover tooltip lands in the picture
-  timeout 600 xvfb-run -a -s "-screen 0 7680x4320x24" "$BIN/python" "$WORK/shoot.py" "${ARGS[@]}"
-else
-  timeout 600 "$BIN/python" "$WORK/shoot.py" "${ARGS[@]}"
-fi
+shoot() {  # shoot SIZE WHICH
+  local args=("$BIN/rerun" "$1" "$MODE" "$WORK" "$K" "$OUT" "$R" "$2")
+  if [ "$MODE" = xvfb ]; then
+    # a screen much larger than the window: the pointer (at the screen's centre) stays
+    # outside it, so no hover tooltip lands in the picture
+    timeout 600 xvfb-run -a -s "-screen 0 7680x4320x24" "$BIN/python" "$WORK/shoot.py" "${args[@]}"
+  else
+    timeout 600 "$BIN/python" "$WORK/shoot.py" "${args[@]}"
+  fi
+}
+shoot "$SIZE" all
+shoot "$SMALL" small

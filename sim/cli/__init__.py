@@ -21,14 +21,10 @@ DESCRIPTION = "composim: a 2D robot simulator showing that marginal calibration 
 
 def _command(name: str):
     """The function of a command (imported on use, so each command loads only its code)."""
-    if name in ("openloop", "calibration", "closedloop"):
-        from sim.cli import experiments
+    from sim.experiments.registry import EXPERIMENTS, resolve
 
-        return getattr(experiments, f"cmd_{name}")
-    if name == "trial":
-        from sim.cli.trial import cmd_trial
-
-        return cmd_trial
+    if name in EXPERIMENTS:
+        return resolve(EXPERIMENTS[name].command)
     if name == "paper":
         from sim.cli.paper import cmd_paper
 

@@ -16,6 +16,9 @@ def openloop_columns(config) -> list[Column]:
     cols: list[Column] = [("rho", lambda r: f"{r['rho']:+.2f}")]
     if len(config.horizon) > 1:
         cols.append(("h [s]", lambda r: f"{r['horizon']:g}"))
+    scene = getattr(config, "scene", "")
+    if scene:
+        cols.append(("obstacle", lambda r: r["obstacle"]))
     cols += [
         ("interface", lambda r: r["interface"]),
         ("pos cov95", lambda r: percent(r["component_coverage"]["position"])),
@@ -34,6 +37,13 @@ def openloop_columns(config) -> list[Column]:
         ("Brier", lambda r: fixed(3)(r["brier"])),
         ("ECE", lambda r: fixed(3)(r["ece"])),
     ]
+    if scene:
+        level = f"{config.ellipse_level:g}"
+        cols += [
+            (f"2D cov@{level}", lambda r: percent(r["ellipse_coverage"])),
+            (f"2D analytic@{level}", lambda r: maybe(percent, r["ellipse_analytic"])),
+            ("region", lambda r: f"{r['region']} rank {r['region_rank']}"),
+        ]
     return cols
 
 
@@ -94,4 +104,16 @@ TRIAL_COLUMNS: list[Column] = [
     ("pred std", lambda r: f"{r['pred_std']:.3f}"),
     ("risk", lambda r: f"{r['risk']:.4f}"),
     ("decision", lambda r: "go" if r["go"] else "STOP"),
+]
+
+
+OBSTACLE_COLUMNS: list[Column] = [
+    ("rho", lambda r: f"{r['rho']:+.2f}"),
+    ("interface", lambda r: r["interface"]),
+    ("alpha", lambda r: f"{r['alpha']:g}"),
+    ("combine", lambda r: r["combine"]),
+    ("hits by obstacle", lambda r: " ".join(str(c) for c in r["obstacle_collisions"])),
+    ("first hit by obstacle", lambda r: " ".join(str(c) for c in r["first_obstacle_hit"])),
+    ("collision rate", lambda r: maybe(percent, r["collision_rate"])),
+    ("mean go risk", lambda r: maybe(percent, r["mean_go_risk"])),
 ]

@@ -1,12 +1,16 @@
-"""The `composim` argument parser, built from each experiment's option table."""
+"""The `composim` argument parser: a subcommand per registered experiment, then the rest.
+
+Each experiment's subcommand is built from its registry entry (`sim.experiments.registry`):
+its option table, then its other arguments.
+"""
 
 from __future__ import annotations
 
 import argparse
 
 from sim.errors import UsageError
-from sim.experiments import calibration, closedloop, openloop, trial
 from sim.experiments.parameters import SEED
+from sim.experiments.registry import EXPERIMENTS, Argument, output_arguments
 from sim.options import OptionTable
 
 
@@ -23,40 +27,23 @@ def add_options(p: argparse.ArgumentParser, table: OptionTable) -> None:
         )
 
 
-def _add_output(p: argparse.ArgumentParser, *, out: bool = True, rrd: str | None = None) -> None:
-    p.add_argument("--format", default="table", help="table | json | csv (default table)")
-    if rrd:
-        p.add_argument("--rrd", help=rrd)
-    if out:
-        p.add_argument("--out", help="write a run directory here")
-    p.add_argument("--force", action="store_true", help="replace an existing output")
+def add_arguments(p: argparse.ArgumentParser, arguments: tuple[Argument, ...]) -> None:
+    """The arguments of a command beyond its option table, in order."""
+    for a in arguments:
+        if a.switch:
+            p.add_argument(a.flag, action="store_true", help=a.help)
+        elif a.default is not None:
+            p.add_argument(a.flag, default=a.default, help=a.help)
+        else:
+            p.add_argument(a.flag, help=a.help)
 
 
 def _experiments(sub) -> None:
-    p = sub.add_parser("openloop", help="open-loop calibration of the interfaces (paper Sec. IV-A)")
-    add_options(p, openloop.OPTIONS)
-    _add_output(p, rrd="write the statistics as a Rerun recording")
-
-    p = sub.add_parser("calibration", help="finite joint calibration study (paper Sec. IV-C)")
-    add_options(p, calibration.OPTIONS)
-    _add_output(p)
-
-    p = sub.add_parser("closedloop", help="closed-loop crossing trials (paper Sec. IV-B)")
-    add_options(p, closedloop.OPTIONS)
-    p.add_argument(
-        "--record-collisions", default="0", help="record the first N collided trials (default 0)"
-    )
-    _add_output(p, rrd="write the batch statistics as a Rerun recording")
-
-    p = sub.add_parser("trial", help="replay one trial by its index, step by step")
-    add_options(p, trial.OPTIONS)
-    _add_output(p, out=False, rrd="write the trial as a Rerun recording")
-    p.add_argument(
-        "--view",
-        action="store_true",
-        help="open the recording in the Rerun viewer, listening on 127.0.0.1 only (the file "
-        "of --rrd; without --rrd the viewer reads it from its input and no file is kept)",
-    )
+    """One subcommand per registered experiment, in registry order."""
+    for experiment in EXPERIMENTS.values():
+        p = sub.add_parser(experiment.name, help=experiment.help)
+        add_options(p, experiment.options)
+        add_arguments(p, experiment.arguments)
 
 
 def _paper(sub) -> None:
@@ -131,7 +118,7 @@ def _audit(sub) -> None:
     p.add_argument("--drop-missing", action="store_true", help="drop rows with invalid values")
     p.add_argument("--example", metavar="PATH", help="write a synthetic example log and exit")
     p.add_argument("--seed", default=SEED.default, help=f"root seed (default {SEED.default})")
-    _add_output(p)
+    add_arguments(p, output_arguments())
 
 
 def build_parser(description: str, version: str) -> Parser:

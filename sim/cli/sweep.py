@@ -6,10 +6,10 @@ import re
 from pathlib import Path
 
 from sim import options as opt
-from sim.cli.columns import CALIBRATION_COLUMNS, CLOSEDLOOP_COLUMNS, openloop_columns
 from sim.cli.common import check_format, emit, log
 from sim.errors import UsageError
 from sim.experiments.parameters import MAX_TRIALS
+from sim.experiments.registry import EXPERIMENTS, resolve
 from sim.io.formats import Column
 
 
@@ -38,13 +38,12 @@ def sweep_executor(args):
 
 
 def sweep_columns(sweep) -> list[Column]:
-    """The experiment's table columns, after a column for each other varying parameter."""
-    if sweep.experiment == "closedloop":
-        columns, shown = CLOSEDLOOP_COLUMNS, {"rho", "interface", "alpha", "trials"}
-    elif sweep.experiment == "openloop":
-        columns, shown = openloop_columns(sweep.points[0].config), {"rho", "interface"}
-    else:
-        columns, shown = CALIBRATION_COLUMNS, {"rho", "n_cal", "reps"}
+    """The experiment's table columns (its registry entry's), after a column for each other
+    varying parameter."""
+    rule = EXPERIMENTS[sweep.experiment].sweep
+    columns, shown = resolve(rule.columns), set(rule.shown)
+    if callable(columns):  # columns that depend on the config (the levels, the horizons)
+        columns = columns(sweep.points[0].config)
 
     def cell(value) -> str:
         return f"{value:g}" if isinstance(value, float) else str(value)

@@ -65,26 +65,96 @@ def _print_tables(document: dict, fmt: str) -> None:
         )
 
 
+def scene_step_rows(steps: list[dict]) -> list[dict]:
+    """A scene's steps as flat rows: the robot, the combined risk, each obstacle's q and
+    contact (obstacles counted from 1)."""
+    rows = []
+    for s in steps:
+        row = {k: s[k] for k in ("step", "t", "u", "risk", "go", "committed")}
+        for i, o in enumerate(s["obstacles"], start=1):
+            row[f"q{i}"] = o["q"]
+            row[f"tau{i}"] = o["tau"]
+            row[f"committed{i}"] = o["committed"]
+        row["hit"] = [i for i, o in enumerate(s["obstacles"], start=1) if o["collided"]]
+        rows.append(row)
+    return rows
+
+
+def scene_step_columns(n: int) -> list:
+    """The table's columns for a scene of n obstacles (q_i blank once committed)."""
+
+    def q(i):
+        return lambda r: "" if r[f"committed{i}"] else f"{r[f'q{i}']:.4f}"
+
+    def decision(r):
+        return "committed" if r["committed"] else "go" if r["go"] else "STOP"
+
+    return [
+        ("step", lambda r: r["step"]),
+        ("t [s]", lambda r: f"{r['t']:.1f}"),
+        ("robot u", lambda r: f"{r['u']:+.2f}"),
+        *((f"q{i}", q(i)) for i in range(1, n + 1)),
+        ("risk", lambda r: "" if r["committed"] else f"{r['risk']:.4f}"),
+        ("decision", decision),
+        ("hit", lambda r: ",".join(str(i) for i in r["hit"])),
+    ]
+
+
+def _print_scene_tables(document: dict, fmt: str) -> None:
+    config = document["config"]
+    for name, entry in document["interfaces"].items():
+        rows = scene_step_rows(entry["steps"])
+        if fmt == "csv":
+            sys.stdout.write(to_csv([{"interface": name, **r} for r in rows], lists="columns"))
+            continue
+        print(
+            f"# scene {config['scene']}, trial {config['index']}, interface {name}, "
+            f"rho {config['rho']:+g}, alpha {config['alpha']:g}, combine {config['combine']}"
+        )
+        n = len(config["scene_model"]["obstacles"])
+        sys.stdout.write(to_table(rows, scene_step_columns(n)))
+        o = entry["outcome"]
+        print(
+            f"outcome: collided={o['collided']} first_obstacle_hit={o['first_obstacle_hit']} "
+            f"obstacles_hit={o['obstacles_hit']} swept_collided={o['swept_collided']} "
+            f"first_collision_step={o['first_collision_step']} stop_steps={o['stop_steps']} "
+            f"completion_time_s={o['completion_time_s']:g} timed_out={o['timed_out']}\n"
+        )
+
+
+def _replay_of(config):
+    """(replay, its document, how to print it, its recorder) of a crossing or scene trial."""
+    if getattr(config, "scene", ""):
+        from sim.experiments.scene_trial import replay_scene_trial, scene_trial_document
+        from viz.recordings.scene_trial import record_scene_trial
+
+        replay = replay_scene_trial(config)
+        return replay, scene_trial_document(replay), _print_scene_tables, record_scene_trial
+    from viz.recordings.trial import record_trial
+
+    replay = trial.replay_trial(config)
+    return replay, trial_document(replay), _print_tables, record_trial
+
+
 def cmd_trial(args) -> int:
     fmt = check_format(args)
-    config = config_of(args, trial.OPTIONS, trial.config_from)
+    from sim.experiments import scene_trial
+
+    config = config_of(args, trial.OPTIONS, scene_trial.config_from)
     rrd = rrd_path(args)
     view = getattr(args, "view", False)
-    replay = trial.replay_trial(config)
-    document = trial_document(replay)
+    replay, document, print_tables, record = _replay_of(config)
     if fmt == "json":
         sys.stdout.write(to_json(document))
     else:
-        _print_tables(document, fmt)
+        print_tables(document, fmt)
     if rrd is not None:
-        from viz.recordings.trial import record_trial
-
-        record_trial(rrd, replay)
+        record(rrd, replay)
         log(f"trial: recording written to {rrd}")
         if view:
             open_viewer(rrd)
     elif view:
-        view_unsaved(replay)
+        view_unsaved(replay, record)
     return 0
 
 
@@ -119,7 +189,7 @@ def open_viewer(path: Path) -> None:
     _start_viewer(viewer_command(path), None, f"open the recording with: {how}")
 
 
-def view_unsaved(replay) -> None:
+def view_unsaved(replay, record=None) -> None:
     """`--view` without `--rrd`: the viewer reads the recording from its standard input.
 
     The recording is written to a temporary file, which is opened as the viewer's input and
@@ -131,11 +201,12 @@ def view_unsaved(replay) -> None:
     if not has_display():
         log(f"trial: no display to open the viewer on; {keep}")
         return
-    from viz.recordings.trial import record_trial
+    if record is None:
+        from viz.recordings.trial import record_trial as record
 
     with tempfile.TemporaryDirectory(prefix="composim-trial-", ignore_cleanup_errors=True) as tmp:
         path = Path(tmp) / f"trial{replay.index}.rrd"
-        record_trial(path, replay)
+        record(path, replay)
         with open(path, "rb") as recording:
             with contextlib.suppress(OSError):  # where an open file cannot be removed: below
                 path.unlink()

@@ -2,23 +2,25 @@
 
 Which path runs when (`sim.engines.run.run_batch`, engine "batch"):
 
-- A condition runs here when its rule has the paper's Gaussian error law
-  (`GaussianErrorLaw`, any rho, |rho| = 1 included), errors fresh or AR(1) across steps
-  (`TemporalDependence`), the `CrossingController`, and an interface for which the
-  controller gives a `GoTable` (every Gaussian interface, and the conformal one). Any
-  other condition (other marginals or copulas, an interface without a table) runs
+- A condition runs here when its rule and world are what the kernel implements
+  (`compiled_table`, the one capability check): the `CrossingScenario` itself, the
+  paper's Gaussian error law (`GaussianErrorLaw`, any rho, |rho| = 1 included), errors
+  fresh or AR(1) across steps (`TemporalDependence`), the `CrossingController`, and an
+  interface for which `sim.engines.gotable.go_table` gives a table (every Gaussian
+  interface, and the conformal one). Any other condition (other marginals or copulas, an
+  interface without a table, a subclass of any of these) runs
   `sim.engines.batch.run_chunk`, the NumPy statement of the rule, which stays the
   reference. The pymunk world always runs through `sim.engines.step.run_trials`.
 - Small batches run in NumPy too: importing numba and loading the compiled kernel costs
   about half a second, more than the NumPy path needs for `COMPILE_WORTH` trial-conditions.
 
 Why it is exact: the kernel (`sim.engines.kernel`) performs the NumPy path's IEEE operations
-in the same order on the same values, and takes each go/stop decision from the
-controller's `GoTable`, whose decisions equal `plan`'s where it gives them; where it does
-not (a Gaussian risk within 2e-12 of alpha, about once in 1e10 decisions, or a non-finite
-mean), the trial is run again from its start by `run_chunk`. A trial depends on nothing but
-its own draws, so the outcomes equal the NumPy path's trial by trial (the tests compare
-them over many parameter points).
+in the same order on the same values, and takes each go/stop decision from the rule's
+`GoTable` (`sim.engines.gotable`), whose decisions equal `plan`'s where it gives them;
+where it does not (a Gaussian risk within 2e-12 of alpha, about once in 1e10 decisions,
+or a non-finite mean), the trial is run again from its start by `run_chunk`. A trial
+depends on nothing but its own draws, so the outcomes equal the NumPy path's trial by
+trial (the tests compare them over many parameter points).
 
 Trials are processed one block of `TRIAL_BLOCK` at a time, every condition of the batch on
 the block while its normals are in cache, and the block draws only the steps its trials
@@ -35,8 +37,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from estimators.laws import GaussianErrorLaw, TemporalDependence
-from planners.crossing import GAUSSIAN, CrossingController, GoTable
+from planners.crossing import CrossingController
 from sim.engines.batch import ArrayPhysics, run_chunk
+from sim.engines.gotable import GAUSSIAN, GoTable, go_table
 from sim.engines.step import StepRule, run_trials
 from sim.model.outcomes import NO_COLLISION, TrialOutcomes
 from sim.model.randomness import TRIAL_BLOCK, TrialDraws
@@ -68,7 +71,25 @@ def robot_positions(scenario: CrossingScenario) -> np.ndarray:
 
 
 def compiled_table(rule: StepRule, scenario: CrossingScenario) -> GoTable | None:
-    """The controller's `GoTable` of a rule the kernel implements, else None."""
+    """The go/stop table of a rule the kernel implements in this world, else None.
+
+    This is the kernel's one capability check. The kernel implements exactly:
+
+    - the world of `CrossingScenario` itself: its box rule (`overlaps`), its goal test, the
+      swept test of `sim.model.collision` on its geometry, a finite positive step length
+      and at least one step;
+    - the paper's Gaussian error law (`GaussianErrorLaw`, any rho, |rho| = 1 included);
+    - errors fresh or AR(1) across steps (`TemporalDependence`);
+    - the go/stop rule of `CrossingController`;
+    - an interface for which `go_table` gives a table (the base Gaussian prediction, and
+      the conformal empirical law).
+
+    Classes are matched exactly: a subclass may change any method the kernel writes out
+    (a scenario's `overlaps`, a law's map of the normals, a controller's `plan`), so it is
+    refused and its condition runs the NumPy path.
+    """
+    if type(scenario) is not CrossingScenario:
+        return None
     step = scenario.step_length
     if not (np.isfinite(step) and step > 0 and scenario.max_steps >= 1):
         return None
@@ -76,7 +97,7 @@ def compiled_table(rule: StepRule, scenario: CrossingScenario) -> GoTable | None
         return None
     if type(rule.controller) is not CrossingController:
         return None
-    return rule.controller.go_table(rule.interface, robot_positions(scenario))
+    return go_table(rule.controller, rule.interface, robot_positions(scenario))
 
 
 class CompiledConditions:

@@ -2,7 +2,7 @@
 
 `advance_block` is the batch engine's loop (`sim.engines.step.run_trials` on an
 `ArrayPhysics`) written out per trial for the Gaussian error law, AR(1) errors in time and
-the controller's `GoTable` (`planners.crossing`). It performs the same IEEE operations, in
+the rule's `GoTable` (`sim.engines.gotable`). It performs the same IEEE operations, in
 the same order, on the same float64 values as the NumPy path: the law's map of the normals,
 the predicted mean, the moves, the discrete and swept contact tests (`sim.model.collision`),
 so every outcome is equal bit for bit (numba compiles without fast-math, so no operation is
@@ -27,7 +27,7 @@ from sim.engines import jitcache
 
 RUNNING, DONE, UNDECIDED = 0, 1, 2  # trial status
 _OPTIONS = dict(nogil=True, error_model="numpy")  # no Python checks on a float division
-GAUSSIAN = 0  # planners.crossing.GAUSSIAN; any other kind is the empirical law
+GAUSSIAN = 0  # sim.engines.gotable.GAUSSIAN; any other kind is the empirical law
 
 _SIGNATURE = (
     "int64("

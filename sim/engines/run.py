@@ -20,6 +20,7 @@ from estimators.laws import TemporalDependence, make_error_law
 from planners import CrossingController
 from sim.engines.batch import run_chunk
 from sim.engines.compiled import COMPILE_WORTH, CompiledConditions
+from sim.engines.model import EngineModel
 from sim.engines.step import StepRule
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import TrialOutcomes
@@ -31,26 +32,17 @@ ENGINES = ("batch", "pymunk")  # the command line's engines
 BATCH_PATHS = ("numpy", "compiled")  # paths of the batch engine, forced (tests, benchmarks)
 
 
-def step_rule(
-    condition: Condition,
-    *,
-    seed: int,
-    sigma_p: float,
-    sigma_v: float,
-    radius: float,
-    n_cal: int,
-    scenario: CrossingScenario,
-    marginals: str = "gaussian",
-    dependence: str = "gaussian",
-    temporal_phi: float = 0.0,
-) -> StepRule:
+def step_rule(condition: Condition, model: EngineModel) -> StepRule:
     """The step rule of one condition: its error law, deployed interface and planner."""
-    law = make_error_law(sigma_p, sigma_v, condition.rho, marginals, dependence)
-    controller = CrossingController(
-        alpha=condition.alpha, radius=radius, speed=scenario.speed, commit_x=scenario.commit_x
+    law = make_error_law(
+        model.sigma_p, model.sigma_v, condition.rho, model.marginals, model.dependence
     )
-    interface = deploy_interface(condition.interface, law, seed, n_cal)
-    return StepRule(law, interface, controller, TemporalDependence(temporal_phi))
+    scenario = model.scenario
+    controller = CrossingController(
+        alpha=condition.alpha, radius=model.radius, speed=scenario.speed, commit_x=scenario.commit_x
+    )
+    interface = deploy_interface(condition.interface, law, model.seed, model.n_cal)
+    return StepRule(law, interface, controller, TemporalDependence(model.temporal_phi))
 
 
 def chunk_engine(engine: str) -> Callable[[TrialDraws, StepRule, CrossingScenario], TrialOutcomes]:
@@ -92,21 +84,13 @@ def run_batch(
     conditions: Sequence[Condition],
     trials: int,
     *,
-    seed: int,
-    sigma_p: float,
-    sigma_v: float,
-    radius: float,
-    n_cal: int,
-    scenario: CrossingScenario,
+    model: EngineModel,
     chunk_trials: int = DEFAULT_CHUNK_TRIALS,
     first_trial: int = 0,
     on_chunk: Callable[[int], None] | None = None,
-    marginals: str = "gaussian",
-    dependence: str = "gaussian",
-    temporal_phi: float = 0.0,
     engine: str = "batch",
 ) -> list[TrialOutcomes]:
-    """Run trials [first_trial, first_trial + trials) under every condition.
+    """Run trials [first_trial, first_trial + trials) under every condition of `model`.
 
     Returns one TrialOutcomes per condition, in the order given. The result depends neither
     on `chunk_trials` nor on `engine` ("batch", vectorised, or "pymunk", the reference world
@@ -117,23 +101,13 @@ def run_batch(
         raise ValueError("chunk_trials must be at least 1")
     if engine not in (*ENGINES, *BATCH_PATHS):
         raise ValueError(f"unknown engine '{engine}'; valid: {', '.join(ENGINES)}")
-    model = dict(
-        seed=seed,
-        sigma_p=sigma_p,
-        sigma_v=sigma_v,
-        radius=radius,
-        n_cal=n_cal,
-        scenario=scenario,
-        marginals=marginals,
-        dependence=dependence,
-        temporal_phi=temporal_phi,
-    )
-    rules = [step_rule(c, **model) for c in conditions]
+    scenario = model.scenario
+    rules = [step_rule(c, model) for c in conditions]
     run_chunk_of = batch_engine(engine, rules, scenario, trials * len(rules))
     parts: list[list[TrialOutcomes]] = [[] for _ in conditions]
     stop = first_trial + trials
     for start in range(first_trial, stop, chunk_trials):
-        draws = TrialDraws(seed, start, min(start + chunk_trials, stop), scenario)
+        draws = TrialDraws(model.seed, start, min(start + chunk_trials, stop), scenario)
         for i, outcomes in enumerate(run_chunk_of(draws)):
             parts[i].append(outcomes)
         draws.release()

@@ -19,6 +19,7 @@ import numpy as np
 from estimators.composition import composed_error, covariance_sum_variance
 from estimators.interfaces import sample_covariance
 from sim.experiments import parameters as p
+from sim.experiments.rows import is_count, is_fraction, is_number, is_share, row_problem
 from sim.model.randomness import Stream, generator
 from sim.options import Option, check_fields, check_value, config_fields
 from sim.stats import metrics
@@ -177,3 +178,30 @@ def held_out_coverage(law, test_z: np.ndarray, h: float, half_widths: np.ndarray
         for k, half in enumerate(half_widths[:, rows]):
             covered[k, rows] = np.mean(abs_test <= half[:, None], axis=1)
     return covered
+
+
+def check_row(config: CalibrationStudyConfig, row: dict) -> str | None:
+    """Why `row` cannot be a calibration row of `config`, or None: the fraction of `reps`
+    repetitions within tolerance, and quantiles of coverages (`run_calibration_study`)."""
+    reps = config.reps
+    number = (is_number, "a number", None)
+    return row_problem(
+        row,
+        {
+            "rho": number,
+            "n_cal": (is_count, "an integer", None),
+            "reps": (is_count, "an integer", None),
+            "tolerance": number,
+            "fraction_within_tolerance": (
+                lambda v: is_share(v, reps),
+                f"a share of the {reps} repetitions",
+                None,
+            ),
+            "analytic_coverage_quantiles": (
+                lambda v: v is None or is_fraction(v),
+                "a number in [0, 1] or null",
+                QUANTILES,
+            ),
+            "test_coverage_quantiles": (is_fraction, "a number in [0, 1]", QUANTILES),
+        },
+    )

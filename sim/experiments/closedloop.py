@@ -9,11 +9,13 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from sim.engines import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch
+from sim.engines.scene_run import SceneModel, run_scene_batch
 from sim.experiments import parameters as p
 from sim.model.deployment import Condition
 from sim.model.outcomes import OUTCOME_COLUMNS, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scenario import PAPER_SCENARIO, CrossingScenario
+from sim.model.scene_outcomes import SceneOutcomes, obstacle_statistics
 from sim.options import Option, check_fields, config_fields
 from sim.stats import metrics
 from sim.stats.paired import mcnemar_exact, paired_bootstrap_ci
@@ -39,6 +41,8 @@ OPTIONS: tuple[Option, ...] = (
     p.MARGINALS,
     p.DEPENDENCE,
     p.TEMPORAL_PHI,
+    p.SCENE,
+    p.COMBINE,
     Option("engine", "batch", "batch | pymunk", kind=str, parse=_engine, sweep=False),
     Option(
         "chunk_trials",
@@ -75,6 +79,8 @@ class ClosedLoopConfig(p.ClosedLoopModel):
     marginals: str = _DEFAULT["marginals"]  # marginal law of each module's error
     dependence: str = _DEFAULT["dependence"]  # copula coupling the two errors
     temporal_phi: float = _DEFAULT["temporal_phi"]  # AR(1) coefficient across steps
+    scene: str = _DEFAULT["scene"]  # a scene's name or file ("": section 4's crossing)
+    combine: str = _DEFAULT["combine"]  # how a scene's per-obstacle risks combine
 
     def __post_init__(self) -> None:
         """Refuse a value the options would refuse (ValueError naming the field and its
@@ -93,9 +99,37 @@ class ClosedLoopConfig(p.ClosedLoopModel):
         ]
 
     def as_dict(self) -> dict:
+        """The config as plain values; a scene's whole description when it has one (and
+        without the scene keys when it has none, as before scenes)."""
         d = asdict(self)
         d["scenario"] = asdict(self.scenario)
+        if not self.scene:
+            del d["scene"], d["combine"]
+        else:
+            from sim.model.scenefile import scene_description
+
+            d["scene"] = scene_description(self.scene_model())
         return d
+
+    @property
+    def dt(self) -> float:
+        """The control step of the trials [s] (the scene's robot's, with a scene)."""
+        return self.scene_model().robot.dt if self.scene else self.scenario.dt
+
+    def scene_model(self):
+        """The `Scene` of `scene`, its step limit from the scenario's when set apart from
+        the scene's default by --max-steps (None without a scene)."""
+        return p.scene_of(self._scene_values(), OPTIONS)
+
+    def _scene_values(self) -> dict:
+        return {
+            "scene": self.scene,
+            "rho": self.rho,
+            "marginals": self.marginals,
+            "dependence": self.dependence,
+            "max_steps": self.scenario.max_steps,
+            **{k: getattr(self, k) for k in p.SCENE_SETS},
+        }
 
 
 @dataclass(frozen=True)
@@ -104,6 +138,7 @@ class ClosedLoopResult:
 
     conditions: list[Condition]
     outcomes: list[TrialOutcomes]
+    scene_outcomes: list[SceneOutcomes] | None = None  # a scene's, beside section 4's
 
     def at(self, rho: float, interface: str, alpha: float) -> TrialOutcomes:
         """The outcomes of one condition."""
@@ -115,7 +150,10 @@ class ClosedLoopResult:
 
 def config_from(values: dict) -> ClosedLoopConfig:
     """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
-    p.check_error_model(values)
+    if values["scene"]:
+        p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    else:
+        p.check_error_model(values)
     scenario = replace(PAPER_SCENARIO, max_steps=values["max_steps"])
     return ClosedLoopConfig(**config_fields(OPTIONS, values), scenario=scenario)
 
@@ -136,6 +174,19 @@ def run_closedloop(
     """
     conditions = config.conditions()
     chunk = config.chunk_trials if config.engine == "batch" else TRIAL_BLOCK
+    if config.scene:
+        scene_outcomes = run_scene_batch(
+            [(c, config.combine) for c in conditions],
+            config.trials if trials is None else trials,
+            config.scene_model(),
+            SceneModel.of(config.engine_model()),
+            first_trial=first_trial,
+            chunk_trials=chunk,
+            on_chunk=progress,
+            engine=config.engine,
+        )
+        outcomes = [o.crossing() for o in scene_outcomes]
+        return ClosedLoopResult(conditions, outcomes, scene_outcomes)
     outcomes = run_batch(
         conditions,
         config.trials if trials is None else trials,
@@ -143,7 +194,7 @@ def run_closedloop(
         chunk_trials=chunk,
         on_chunk=progress,
         engine=config.engine,
-        **config.engine_model(),
+        model=config.engine_model(),
     )
     return ClosedLoopResult(conditions, outcomes)
 
@@ -162,14 +213,28 @@ def condition_row(condition: Condition, outcomes: TrialOutcomes, dt: float) -> d
 def closedloop_rows(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict]:
     """The JSON rows of every condition, in the config's order."""
     return [
-        condition_row(c, o, config.scenario.dt)
+        condition_row(c, o, config.dt)
         for c, o in zip(result.conditions, result.outcomes, strict=True)
     ]
 
 
 def closedloop_document(config: ClosedLoopConfig, result: ClosedLoopResult) -> dict:
     rows = closedloop_rows(config, result)
-    return {"config": config.as_dict(), "rows": rows, "comparisons": comparisons(config, result)}
+    document = {"config": config.as_dict(), "rows": rows}
+    if result.scene_outcomes is not None:
+        document["obstacles"] = obstacle_rows(config, result)
+    document["comparisons"] = comparisons(config, result)
+    return document
+
+
+def obstacle_rows(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict]:
+    """A scene's own rows, one per condition: per-obstacle collisions and first hits, and
+    the mean combined risk of the go decisions beside the realised collision rate."""
+    return [
+        {"rho": c.rho, "interface": c.interface, "alpha": c.alpha, "combine": config.combine,
+         **obstacle_statistics(o)}
+        for c, o in zip(result.conditions, result.scene_outcomes, strict=True)
+    ]  # fmt: skip
 
 
 def comparisons(config: ClosedLoopConfig, result: ClosedLoopResult) -> list[dict]:
@@ -243,7 +308,7 @@ def trials_table(config: ClosedLoopConfig, result: ClosedLoopResult):
     def column(value) -> np.ndarray:
         return np.concatenate([value(c, o) for c, o in pairs])
 
-    outcomes = [o.columns(config.scenario.dt) for _, o in pairs]
+    outcomes = [o.columns(config.dt) for _, o in pairs]
     return pa.table(
         {
             "rho": column(lambda c, o: np.full(n, c.rho)),

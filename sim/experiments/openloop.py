@@ -8,16 +8,20 @@ risk. The same held-out normals and query means serve every rho, horizon and int
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 from scipy.special import ndtr
 
 from estimators.composition import composed_error
+from estimators.plane import lane_region
 from estimators.predictions import GaussianPrediction
 from sim.experiments import parameters as p
+from sim.experiments.rows import is_count, is_fraction, is_number, is_share, row_problem
 from sim.model.deployment import deploy_interface
 from sim.model.randomness import Stream, generator
+from sim.model.scene import MAX_OBSTACLES
 from sim.options import Option, check_fields, check_value, config_fields
 from sim.stats import metrics
 
@@ -44,6 +48,7 @@ OPTIONS: tuple[Option, ...] = (
     p.RADIUS,
     p.MARGINALS,
     p.DEPENDENCE,
+    p.SCENE,
 )
 _DEFAULT = {o.key: o.value for o in OPTIONS}
 
@@ -51,6 +56,8 @@ _DEFAULT = {o.key: o.value for o in OPTIONS}
 @dataclass(frozen=True)
 class OpenLoopConfig(p.ErrorModel):
     """Parameters of the open-loop evaluation (defaults: `OPTIONS`)."""
+
+    scene: ClassVar[str] = ""  # none: section 2's one module pair (`SceneOpenLoopConfig`)
 
     rho: tuple[float, ...] = _DEFAULT["rho"]
     interfaces: tuple[str, ...] = _DEFAULT["interface"]
@@ -81,11 +88,20 @@ class OpenLoopConfig(p.ErrorModel):
             "OpenLoopConfig.component_level", level, lo=0.0, hi=1.0, lo_open=True, hi_open=True
         )
 
+    def as_dict(self) -> dict:
+        """The config as plain values."""
+        return asdict(self)
+
 
 def config_from(values: dict) -> OpenLoopConfig:
-    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
-    p.check_error_model(values)
-    return OpenLoopConfig(**config_fields(OPTIONS, values))
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`): a
+    `SceneOpenLoopConfig` with --scene, else an `OpenLoopConfig` (no scene key at all)."""
+    fields = config_fields(OPTIONS, values)
+    if not fields.pop("scene"):
+        p.check_error_model(values)
+        return OpenLoopConfig(**fields)
+    p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    return SceneOpenLoopConfig(**fields, scene=values["scene"])
 
 
 @dataclass(frozen=True)
@@ -145,7 +161,32 @@ def evaluate_with_details(
     Returns:
         (rows, details or None).
     """
-    law = config.error_law(rho)
+    evaluated = evaluate_law(config, config.error_law(rho), rho, horizon, samples, details)
+    return evaluated.rows, evaluated.details
+
+
+@dataclass(frozen=True)
+class LawEvaluation:
+    """The rows of one error law at one horizon, with what they were computed from."""
+
+    rows: list[dict]
+    details: dict | None
+    data: ComposedSamples  # the held-out composed errors
+    interfaces: list  # the deployed interfaces, in the rows' order
+
+
+def evaluate_law(
+    config: OpenLoopConfig,
+    law,
+    rho: float,
+    horizon: float,
+    samples,
+    details: bool = False,
+    key: tuple[int, ...] = (),
+) -> LawEvaluation:
+    """The open-loop rows of every interface of `config` under the error law `law` (the
+    rows' "rho" is `rho`), on the matched draws `samples`, the empirical and conformal
+    interfaces calibrated on the stream of `key` (`deploy_interface`)."""
     data = composed_samples(law, horizon, samples, config.radius)
     abs_e_h = np.abs(data.e_h)
     true_std = float(np.sqrt(max(float(law.composed_variance(horizon)), 0.0)))
@@ -154,10 +195,12 @@ def evaluate_with_details(
         "position": float(np.mean(np.abs(data.e_p) <= half_p)),
         "velocity": float(np.mean(np.abs(data.e_v) <= half_v)),
     }
-    achieved_rho = float(np.corrcoef(data.e_p, data.e_v)[0, 1]) if rho not in (-1, 1) else rho
-    rows, extras = [], {}
+    exact_rho = law.rho in (-1, 1)
+    achieved_rho = law.rho if exact_rho else float(np.corrcoef(data.e_p, data.e_v)[0, 1])
+    rows, extras, interfaces = [], {}, []
     for name in config.interfaces:
-        interface = deploy_interface(name, law, config.seed, config.n_cal)
+        interface = deploy_interface(name, law, config.seed, config.n_cal, key)
+        interfaces.append(interface)
         at_zero = interface.predict(np.zeros(1), np.zeros(1), horizon)
         half = {lv: _scalar(at_zero.half_width(float(lv))) for lv in config.levels}
         coverage = {lv: float(np.mean(abs_e_h <= half[lv])) for lv in config.levels}
@@ -185,13 +228,14 @@ def evaluate_with_details(
         if details:
             extras[interface.name] = _interface_details(config, data, nll_terms, risk, brier, ece)
     if not details:
-        return rows, None
+        return LawEvaluation(rows, None, data, interfaces)
     components = {"position": {}, "velocity": {}}
     for lv in config.levels:
         half_p, half_v = law.marginal_half_width(float(lv))
         components["position"][lv] = float(np.mean(np.abs(data.e_p) <= half_p))
         components["velocity"][lv] = float(np.mean(np.abs(data.e_v) <= half_v))
-    return rows, {"components": components, "interfaces": extras}
+    found = {"components": components, "interfaces": extras}
+    return LawEvaluation(rows, found, data, interfaces)
 
 
 def _interface_details(config, data, nll_terms, risk, brier: float, ece: float) -> dict:
@@ -230,7 +274,10 @@ def _analytic(half_width: float, true_std: float, gaussian_truth: bool) -> float
 
 
 def run_openloop(config: OpenLoopConfig) -> list[dict]:
-    """Rows of the open-loop evaluation: rho-major, then horizon, then interface."""
+    """Rows of the open-loop evaluation: rho-major, then horizon, then interface (with a
+    scene, then obstacle before interface: `run_scene_openloop`)."""
+    if isinstance(config, SceneOpenLoopConfig):
+        return run_scene_openloop(config)
     samples = OpenLoopSamples.draw(config)
     return [
         row
@@ -303,3 +350,155 @@ def _ece_se(risk: np.ndarray, event: np.ndarray, bins: int) -> float:
     full = n_b > 0
     within = s2[full] - s1[full] ** 2 / n_b[full]  # n_b var_b
     return float(np.sqrt(np.sum(np.maximum(within, 0.0))) / q.size)
+
+
+def check_row(config: OpenLoopConfig, row: dict) -> str | None:
+    """Why `row` cannot be an open-loop row of `config`, or None: its coverages are shares
+    of `samples` held-out samples, its probabilities, scores and correlation in their
+    ranges (`evaluate_with_details`; with a scene, `scene_rows` as well)."""
+    n = config.samples
+    share = (lambda v: is_share(v, n), f"a share of the {n} samples")
+    prob = (is_fraction, "a number in [0, 1]")
+    number = (is_number, "a number", None)
+    correlation = (lambda v: is_number(v) and not abs(v) > 1.0, "a correlation in [-1, 1]")
+    expected = {
+        "rho": number,
+        "horizon": number,
+        "interface": (lambda v: isinstance(v, str), "a name", None),
+        "variance": (lambda v: is_number(v) and not v < 0, "a number >= 0", None),
+        "coverage": (*share, config.levels),
+        "analytic_coverage": (lambda v: v is None or prob[0](v), prob[1], config.levels),
+        "nll": number,
+        "brier": (*prob, None),
+        "ece": (*prob, None),
+        "component_coverage": (*share, ("position", "velocity")),
+        "achieved_rho": (*correlation, None),
+    }
+    if isinstance(config, SceneOpenLoopConfig):
+        rhos = (
+            lambda v: isinstance(v, list) and len(v) == 2 and correlation[0](v[0])
+            and (v[1] is None or correlation[0](v[1])),
+            "[along, across] correlations (across: null when exact)",
+        )  # fmt: skip
+        expected |= {
+            "obstacle": (lambda v: is_count(v) and v < MAX_OBSTACLES, "an obstacle index", None),
+            "axis_rho": (*rhos, None),
+            "region": (lambda v: v in ("ellipse", "rectangle"), "ellipse or rectangle", None),
+            "region_rank": (lambda v: v in (0, 1, 2), "a rank 0, 1 or 2", None),
+            "ellipse_coverage": (*share, None),
+            "ellipse_analytic": (lambda v: v is None or prob[0](v), prob[1], None),
+        }
+    return row_problem(row, expected)
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+@dataclass(frozen=True)
+class SceneOpenLoopConfig(OpenLoopConfig):
+    """The open loop on the obstacles of a scene (`--scene`, SPEC section 10).
+
+    The scene sets every axis's sigmas and the conflict radius: `sigma_p`, `sigma_v` and
+    `radius` keep their defaults. `ellipse_level` is the nominal coverage of the 2D regions.
+    """
+
+    scene: str = ""  # a built-in scene's name or a scene file
+    ellipse_level: float = 0.95
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.scene, str) or not self.scene:
+            raise ValueError(f"SceneOpenLoopConfig.scene: {self.scene!r} is not a scene")
+        unit = dict(lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+        check_value("SceneOpenLoopConfig.ellipse_level", self.ellipse_level, **unit)
+
+    def scene_model(self):
+        """The `Scene` of `scene` (checked as the command line checks it)."""
+        values = {k: getattr(self, k) for k in ("scene", "rho", "marginals", "dependence")}
+        return p.scene_of(values | {k: getattr(self, k) for k in p.SCENE_SETS}, OPTIONS)
+
+    def as_dict(self) -> dict:
+        """The config as plain values, with the scene's whole description."""
+        from sim.model.scenefile import scene_description
+
+        return asdict(self) | {"scene": scene_description(self.scene_model())}
+
+
+def scene_axis_normals(config: OpenLoopConfig, i: int, axis: int) -> np.ndarray:
+    """The (2, samples) held-out standard normals of obstacle i's lane axis `axis`: obstacle
+    0's along axis from section 3's stream (Stream.OPENLOOP_ERRORS), every other axis from
+    Stream.SCENE_OPENLOOP keyed (i, axis)."""
+    if (i, axis) == (0, 0):
+        rng = generator(config.seed, Stream.OPENLOOP_ERRORS)
+    else:
+        rng = generator(config.seed, Stream.SCENE_OPENLOOP, i, axis)
+    return rng.standard_normal((2, config.samples))
+
+
+def run_scene_openloop(config: SceneOpenLoopConfig) -> list[dict]:
+    """The rows of a scene: rho-major, then horizon, then obstacle, then interface.
+
+    Each row holds the along-lane numbers of `evaluate_law` for the obstacle's along axis
+    (obstacle 0's equal a crossing's rows without a scene), and the coverage of the
+    interface's `ellipse_level` region of the composed 2D error (`scene_rows`). Every
+    axis has its own held-out draws (`scene_axis_normals`); the query means are shared.
+    """
+    from sim.engines.scene_run import SceneModel, axis_law
+
+    scene = config.scene_model()
+    base = replace(config, radius=scene.robot.radius)
+    model = SceneModel(config.seed, config.n_cal, config.marginals, config.dependence)
+    shared = OpenLoopSamples.draw(base)
+    parts = []
+    for i, obstacle in enumerate(scene.obstacles):
+        z = [scene_axis_normals(base, i, a) if not obstacle.exact(a) else None for a in (0, 1)]
+        for r, rho in enumerate(config.rho):
+            laws = tuple(axis_law(scene, i, a, rho, model) for a in (0, 1))
+            for k, h in enumerate(config.horizon):
+                rows = scene_rows(base, i, laws, rho, h, z, shared.means)
+                parts.append(((r, k, i), rows))
+    parts.sort(key=lambda part: part[0])
+    return [row for _, rows in parts for row in rows]
+
+
+def scene_rows(config, i: int, laws, rho: float, h: float, z, means) -> list[dict]:
+    """Obstacle i's rows at (rho, h) under its axes' laws (along, across or None).
+
+    The composed 2D error is (e_pa + h e_va, e_pc + h e_vc) in the lane frame. An
+    interface's region is its Gaussian ellipse with the quantile of its rank, or for a
+    non-Gaussian prediction (conformal) the rectangle of its per-axis intervals
+    (`estimators.plane.lane_region`). The analytic value is the region's probability under
+    the true N(0, diag(true variances)); None when a law is not Gaussian.
+    """
+    along, across = laws
+    key = () if i == 0 else (i, 0)
+    evaluated = evaluate_law(config, along, rho, h, OpenLoopSamples(z[0], means), key=key)
+    e_c = np.zeros_like(evaluated.data.e_h)
+    across_interfaces = [None] * len(evaluated.interfaces)
+    true_var = [float(along.composed_variance(h)), 0.0]
+    if across is not None:
+        e_c = composed_error(*across.from_standard_normals(z[1][0], z[1][1]), h)
+        across_interfaces = [
+            deploy_interface(name, across, config.seed, config.n_cal, (i, 1))
+            for name in config.interfaces
+        ]
+        true_var[1] = float(across.composed_variance(h))
+    errors = np.stack([evaluated.data.e_h, e_c], axis=-1)
+    gaussian = along.is_gaussian and (across is None or across.is_gaussian)
+    zero = np.zeros(1)
+    out = []
+    pairs = zip(evaluated.rows, evaluated.interfaces, across_interfaces, strict=True)
+    for row, on_lane, off_lane in pairs:
+        region = lane_region(
+            on_lane.predict(zero, zero, h),
+            None if off_lane is None else off_lane.predict(zero, zero, h),
+            config.ellipse_level,
+        )
+        out.append(
+            {"obstacle": i, **row,
+             "axis_rho": [along.rho, None if across is None else across.rho],
+             "region": region.kind, "region_rank": region.rank,
+             "ellipse_coverage": float(np.mean(region.contains(errors))),
+             "ellipse_analytic": region.probability(true_var) if gaussian else None}
+        )  # fmt: skip
+    return out

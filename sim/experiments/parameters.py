@@ -16,6 +16,7 @@ from estimators.interfaces import (
     canonical_interface_name,
 )
 from estimators.laws import make_error_law
+from sim.engines.model import EngineModel
 from sim.errors import UsageError
 from sim.model.randomness import DEFAULT_SEED
 from sim.model.scenario import MAX_STEPS, PAPER_SCENARIO
@@ -145,20 +146,85 @@ class ErrorModel:
 class ClosedLoopModel(ErrorModel):
     """A config of the closed loop: everything the engines need besides conditions and trials.
 
-    For configs with fields seed, sigma_p, sigma_v, radius, n_cal, marginals, dependence,
-    temporal_phi and a `scenario`.
+    For configs with a field (or property) of each field of `EngineModel`: seed, sigma_p,
+    sigma_v, radius, n_cal, scenario, marginals, dependence and temporal_phi.
     """
 
-    def engine_model(self) -> dict:
-        """Keyword arguments of `sim.engines.run_batch` and `sim.engines.step_rule`."""
-        return dict(
-            seed=self.seed,
-            sigma_p=self.sigma_p,
-            sigma_v=self.sigma_v,
-            radius=self.radius,
-            n_cal=self.n_cal,
-            scenario=self.scenario,
-            marginals=self.marginals,
-            dependence=self.dependence,
-            temporal_phi=self.temporal_phi,
+    def engine_model(self) -> EngineModel:
+        """The engines' model of this config (`sim.engines.run_batch`, `step_rule`)."""
+        return EngineModel(
+            **{name: getattr(self, name) for name in EngineModel.__dataclass_fields__}
         )
+
+
+def _scene_text(text: str) -> str:
+    """A scene's name or path as written ("" for none), after checking that it loads."""
+    text = text.strip()
+    if text:
+        from sim.model.scenefile import load_scene
+
+        load_scene(text)
+    return text
+
+
+SCENE = Option(
+    "scene",
+    "",
+    "a scene: a built-in name (crossing, two-lanes, diagonal, crosswalk, intersection, "
+    "shallow, platoon) or a .toml file (SPEC section 10); none: section 4's crossing",
+    kind=str,
+    parse=_scene_text,
+)
+COMBINE = Option(
+    "combine",
+    "product",
+    "with --scene, how per-obstacle risks combine: product | union | max",
+    kind=str,
+    parse=lambda text: _one_of(text, ("product", "union", "max")),
+)
+# Options a scene file sets for itself: with --scene they must keep their defaults.
+SCENE_SETS = {
+    "sigma_p": "obstacle.sigma_p",
+    "sigma_v": "obstacle.sigma_v",
+    "radius": "robot.radius",
+}
+
+
+def _one_of(text: str, names: tuple[str, ...]) -> str:
+    if text not in names:
+        raise ValueError(f"'{text}' is not one of {', '.join(names)}")
+    return text
+
+
+def scene_of(values: dict, table) -> object | None:
+    """The scene of checked option values (None without --scene), its step limit from
+    --max-steps when that is not the default; the options a scene file sets for itself
+    (`SCENE_SETS`) refused when they differ from their defaults, and a copula that cannot
+    reach a correlation of an obstacle axis refused, each in one line."""
+    if not values.get("scene"):
+        return None
+    from sim.model.scenefile import load_scene
+
+    scene = load_scene(values["scene"])
+    defaults = {o.key: o.value for o in table}
+    for key, where in SCENE_SETS.items():
+        if key in values and values[key] != defaults[key]:
+            raise UsageError(
+                f"--{key.replace('_', '-')}: with --scene, the scene file sets it ({where})"
+            )
+    if "max_steps" in values and values["max_steps"] != defaults["max_steps"]:
+        scene = scene.with_max_steps(values["max_steps"])
+    rhos = values["rho"] if isinstance(values["rho"], tuple) else (values["rho"],)
+    for i, o in enumerate(scene.obstacles, start=1):
+        for axis in (0, 1):
+            if o.exact(axis):
+                continue
+            for rho in rhos:
+                try:
+                    make_error_law(
+                        o.sigma_p[axis], o.sigma_v[axis], o.rho_of(axis, rho),
+                        values["marginals"], values["dependence"],
+                    )  # fmt: skip
+                except ValueError as exc:
+                    raise UsageError(f"--rho: obstacle {i}: {exc}") from None
+    return scene

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from estimators import Interface
-from sim.engines import step_rule
+from estimators import GaussianPrediction, Interface
+from sim.engines import EngineModel, step_rule
 from sim.engines.step import Step
 from sim.engines.world import OneTrial, run_world_trial
 from sim.errors import UsageError
@@ -38,10 +38,15 @@ OPTIONS: tuple[Option, ...] = (
     p.MARGINALS,
     p.DEPENDENCE,
     p.TEMPORAL_PHI,
+    p.SCENE,
+    p.COMBINE,
 )
 _DEFAULT = {o.key: o.value for o in OPTIONS}
+SCENE_KEYS = ("scene", "combine")  # the options of a scene trial (`scene_trial`) only
 # the fields of TrialConfig as `check_fields` checks them (one rho; max_steps a field)
-_FIELDS = tuple(replace(o, many=False) if o.key == "rho" else o for o in OPTIONS)
+_FIELDS = tuple(
+    replace(o, many=False) if o.key == "rho" else o for o in OPTIONS if o.key not in SCENE_KEYS
+)
 
 
 @dataclass(frozen=True)
@@ -80,8 +85,8 @@ class TrialConfig(p.ClosedLoopModel):
     @classmethod
     def of_closedloop(cls, config, *, rho: float, alpha: float, index: int) -> TrialConfig:
         """Trial `index` of a closed-loop batch (a `ClosedLoopConfig`) at (rho, alpha)."""
-        shared = ("trials", "seed", "radius", "sigma_p", "sigma_v", "n_cal")
-        shared += ("marginals", "dependence", "temporal_phi")
+        # the engine model's fields but the scenario (the trial's is built of max_steps)
+        shared = ("trials", *(f for f in EngineModel.__dataclass_fields__ if f != "scenario"))
         return cls(
             rho=rho,
             interfaces=tuple(config.interfaces),
@@ -92,17 +97,26 @@ class TrialConfig(p.ClosedLoopModel):
         )
 
 
-def config_from(values: dict) -> TrialConfig:
-    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
+def checked_fields(values: dict) -> dict:
+    """The config fields of checked option values, one rho and the index checked."""
     if len(values["rho"]) != 1:
         raise UsageError("--rho: trial takes a single value")
     if not 0 <= values["index"] < values["trials"]:
         raise UsageError(
             f"--index: {values['index']} is outside [0, {values['trials']}) (the batch's trials)"
         )
-    p.check_error_model(values)
     fields = config_fields(OPTIONS, values)
     fields.update(rho=values["rho"][0])
+    return fields
+
+
+def config_from(values: dict) -> TrialConfig:
+    """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`) of a
+    crossing trial; `sim.experiments.scene_trial.config_from` takes --scene too."""
+    fields = checked_fields(values)
+    p.check_error_model(values)
+    for key in SCENE_KEYS:
+        fields.pop(key)
     return TrialConfig(**fields)
 
 
@@ -130,10 +144,19 @@ class StepRecord:
     obstacle_y_after: float  # [m]
     collided: bool  # overlap after the move (discrete)
     swept_collided: bool  # overlap at some instant of the step
+    committed: bool = False  # past the commit line: the robot goes whatever the risk
+    # what the rule tests: the predicted Y's alpha and 1 - alpha quantiles [m]; when both
+    # lie on one side of the zone |y| <= r, q < alpha
+    decision_lo: float = float("nan")
+    decision_hi: float = float("nan")
+    # the (e_p, e_v) covariance the interface composes at this tau (NaN: an empirical law,
+    # which composes no covariance)
+    assumed_cov: tuple[float, float, float] = (float("nan"),) * 3  # (pp, pv, vv)
 
     @classmethod
-    def of(cls, step: Step, dt: float) -> StepRecord:
-        """The record of a one-trial `Step`."""
+    def of(cls, step: Step, dt: float, rule=None) -> StepRecord:
+        """The record of a one-trial `Step`; with its `StepRule`, what the rule tested."""
+        extra = {} if rule is None else _rule_fields(step, rule)
         return cls(
             step=step.k,
             t=round(step.k * dt, 9),
@@ -152,7 +175,32 @@ class StepRecord:
             obstacle_y_after=float(step.obstacle_y_after[0]),
             collided=bool(step.collided[0]),
             swept_collided=bool(step.swept_collided[0]),
+            **extra,
         )
+
+
+def _rule_fields(step: Step, rule) -> dict:
+    """The commit flag, the quantiles the rule compares with the zone, and the assumed
+    covariance, of a one-trial `Step` under its rule."""
+    controller, prediction = rule.controller, step.prediction
+    alpha, tau = controller.alpha, float(step.tau[0])
+    if isinstance(prediction, GaussianPrediction):
+        lo, hi = (float(v[0]) for v in prediction.central_interval(1.0 - 2.0 * alpha))
+        c = np.asarray(rule.interface.assumed_covariance(tau), dtype=float)
+        cov = (float(c[0, 0]), float(c[0, 1]), float(c[1, 1]))
+    else:  # Y = mean - E: the k-th smallest and largest of the n values (k = ceil(alpha n))
+        errors = prediction.errors(tau) if callable(prediction.errors) else prediction.errors
+        e = np.sort(np.asarray(errors, dtype=float))
+        k = max(1, int(np.ceil(alpha * e.size)))
+        mean = float(np.asarray(prediction.mean, dtype=float).reshape(-1)[0])
+        lo, hi = mean - float(e[-k]), mean - float(e[k - 1])
+        cov = (float("nan"),) * 3
+    return {
+        "committed": bool(step.robot_x[0] > controller.commit_x),
+        "decision_lo": lo,
+        "decision_hi": hi,
+        "assumed_cov": cov,
+    }
 
 
 @dataclass
@@ -226,11 +274,11 @@ def replay_trial(config: TrialConfig, scenario: CrossingScenario | None = None) 
     )
     for name in config.interfaces:
         condition = Condition(config.rho, name, config.alpha)
-        rule = step_rule(condition, **{**config.engine_model(), "scenario": scenario})
+        rule = step_rule(condition, replace(config.engine_model(), scenario=scenario))
         run = TrialRun(interface=rule.interface.name)
 
-        def record(step: Step, run=run) -> None:
-            run.steps.append(StepRecord.of(step, scenario.dt))
+        def record(step: Step, run=run, rule=rule) -> None:
+            run.steps.append(StepRecord.of(step, scenario.dt, rule))
 
         run.outcome = run_world_trial(draws, rule, scenario, on_step=record)
         replay.interfaces[run.interface] = rule.interface

@@ -158,15 +158,23 @@ def _toml_line(key: str, value) -> str:
 
 
 def to_toml(config: dict) -> str:
-    """A flat-or-nested dict as TOML (scalars first, then tables, nested tables dotted)."""
+    """A flat-or-nested dict as TOML (scalars first, then tables, nested tables dotted; a
+    list of dicts as an array of tables)."""
+
+    def tables(v) -> bool:  # a list of tables: TOML's array of tables
+        return isinstance(v, list | tuple) and bool(v) and all(isinstance(x, dict) for x in v)
 
     def table(prefix: str, d: dict) -> list[str]:
-        lines = [_toml_line(k, v) for k, v in d.items() if not isinstance(v, dict)]
+        lines = [_toml_line(k, v) for k, v in d.items() if not (isinstance(v, dict) or tables(v))]
         for k, v in d.items():
+            name = f"{prefix}.{k}" if prefix else k
             if isinstance(v, dict):
-                name = f"{prefix}.{k}" if prefix else k
                 lines.append(f"\n[{name}]")
                 lines.extend(table(name, v))
+            elif tables(v):
+                for item in v:
+                    lines.append(f"\n[[{name}]]")
+                    lines.extend(table(name, item))
         return lines
 
     return "\n".join(table("", config)) + "\n"

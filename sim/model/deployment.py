@@ -31,20 +31,22 @@ class Condition:
             raise ValueError(f"Condition.interface: {self.interface!r} is not a name")
 
 
-def calibration_errors(law, seed: int, n_cal: int) -> np.ndarray:
-    """The (n_cal, 2) calibration errors (e_p, e_v) for `law`, from the calibration stream."""
-    z = calibration_normals(seed, n_cal)
+def calibration_errors(law, seed: int, n_cal: int, key: tuple[int, ...] = ()) -> np.ndarray:
+    """The (n_cal, 2) calibration errors (e_p, e_v) for `law`, from the calibration stream
+    (of a scene's obstacle axis `key` = (obstacle, axis); see `calibration_normals`)."""
+    z = calibration_normals(seed, n_cal, key)
     e_p, e_v = law.from_standard_normals(z[:, 0], z[:, 1])
     return np.column_stack([e_p, e_v])
 
 
-def deploy_interface(name: str, law, seed: int, n_cal: int) -> Interface:
+def deploy_interface(name: str, law, seed: int, n_cal: int, key: tuple[int, ...] = ()) -> Interface:
     """Build interface `name` as deployed under the error law `law`.
 
     The oracle is told the true rho; the empirical and conformal interfaces are fitted on
     n_cal calibration errors of this law (any error law with `from_standard_normals`)
-    drawn from their own stream.
+    drawn from their own stream (`key`: a scene's (obstacle, axis); () is section 4's).
     """
     reports = MarginalReport(law.sigma_p, law.sigma_v)
-    evidence = Evidence(rho=law.rho, calibration_errors=calibration_errors(law, seed, n_cal))
+    errors = calibration_errors(law, seed, n_cal, key)
+    evidence = Evidence(rho=law.rho, calibration_errors=errors)
     return make_interface(name, reports, evidence)

@@ -29,6 +29,10 @@ class Stream(IntEnum):
     CALIBRATION_STUDY = 5  # finite joint calibration: calibration and test sets
     BOOTSTRAP = 6  # resampling for confidence intervals
     AUDIT_EXAMPLE = 7  # the synthetic residual log of `composim audit --example`
+    SCENE_OBSTACLES = 8  # a scene's obstacles after the first: worlds, along-lane normals
+    SCENE_ACROSS = 9  # a scene's across-lane normals, keyed by block and obstacle
+    SCENE_CALIBRATION = 10  # calibration sets of a scene's other obstacle axes
+    SCENE_OPENLOOP = 11  # a scene's held-out open-loop normals, keyed by (obstacle, axis)
 
 
 def generator(seed: int, stream: Stream, *key: int) -> np.random.Generator:
@@ -45,13 +49,17 @@ def standard_normal_pairs(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.standard_normal((n, 2))
 
 
-def calibration_normals(seed: int, n_cal: int) -> np.ndarray:
+def calibration_normals(seed: int, n_cal: int, key: tuple[int, ...] = ()) -> np.ndarray:
     """The (n_cal, 2) standard normals behind every empirical calibration set.
 
     The same normals serve every rho (matched across conditions); the errors are obtained
-    by mapping them through the error law of the condition.
+    by mapping them through the error law of the condition. `key` () is section 4's set
+    (a scene's first obstacle, along its lane); (obstacle, axis) any other axis of a scene,
+    from a stream of its own.
     """
-    return standard_normal_pairs(generator(seed, Stream.CALIBRATION), n_cal)
+    if key in ((), (0, 0)):
+        return standard_normal_pairs(generator(seed, Stream.CALIBRATION), n_cal)
+    return standard_normal_pairs(generator(seed, Stream.SCENE_CALIBRATION, *key), n_cal)
 
 
 class BlockNormals:
@@ -152,15 +160,26 @@ class TrialDraws:
 
     ahead = 8  # steps drawn at a time when a whole range asks for one step [steps]
 
-    def __init__(self, seed: int, start: int, stop: int, scenario) -> None:
+    def __init__(
+        self,
+        seed: int,
+        start: int,
+        stop: int,
+        scenario,
+        stream: Stream = Stream.TRIALS,
+        key: tuple[int, ...] = (),
+    ) -> None:
+        """`scenario` gives the ranges of the worlds (obstacle_y_min/max,
+        obstacle_speed_min/max), or None for a stream of normals only; block b's stream is
+        `generator(seed, stream, b, *key)` (section 4: Stream.TRIALS, no key)."""
         if not 0 <= start <= stop:
             raise ValueError(f"bad trial range [{start}, {stop})")
         self.start, self.stop = start, stop
         first, last = start // TRIAL_BLOCK, -(-stop // TRIAL_BLOCK)
         self.offset = start - first * TRIAL_BLOCK
-        rngs = [generator(seed, Stream.TRIALS, b) for b in range(first, last)]
+        rngs = [generator(seed, stream, b, *key) for b in range(first, last)]
         y0, v = [], []
-        for rng in rngs:
+        for rng in rngs if scenario is not None else ():
             y0.append(rng.uniform(scenario.obstacle_y_min, scenario.obstacle_y_max, TRIAL_BLOCK))
             v.append(
                 rng.uniform(scenario.obstacle_speed_min, scenario.obstacle_speed_max, TRIAL_BLOCK)
@@ -181,18 +200,23 @@ class TrialDraws:
         i1 = min((b + 1) * TRIAL_BLOCK - self.offset, self.n_trials)
         return i0, i1
 
+    def wanted_blocks(self, trials: np.ndarray) -> list[int]:
+        """The blocks (indices into `blocks`) that trials `trials` of the range lie in."""
+        return np.unique((np.asarray(trials) + self.offset) // TRIAL_BLOCK).tolist()
+
     def release(self) -> None:
         """Hand the blocks' buffers on to later draws; these draws give no more normals."""
         for block in self.blocks:
             block.release()
 
-    def normals(self, step: int, trials: np.ndarray | None = None) -> np.ndarray:
+    def normals(self, step: int, trials: np.ndarray | None = None, wanted=None) -> np.ndarray:
         """Standard normals (z1, z2) at `step` of every trial, or of `trials` (sorted indices
-        into the range): shape (2, n) or (2, len(trials))."""
+        into the range): shape (2, n) or (2, len(trials)). `wanted`, when given, is
+        `wanted_blocks(trials)` (for streams of the same range asked for the same trials)."""
         if trials is None:
             wanted = range(len(self.blocks))
-        else:
-            wanted = np.unique((np.asarray(trials) + self.offset) // TRIAL_BLOCK).tolist()
+        elif wanted is None:
+            wanted = self.wanted_blocks(trials)
         parts = [_UNUSED] * len(self.blocks)
         for b in wanted:
             block = self.blocks[b]

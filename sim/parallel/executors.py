@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from sim.errors import UsageError
+from sim.experiments.registry import sweepable
 from sim.parallel.pool import abandon, end_descendants, process_pool, start_helpers
 from sim.parallel.tasks import Task, TaskResult, execute_task, trial_conditions
 
@@ -24,13 +25,9 @@ IN_FLIGHT_PER_WORKER = 2  # tasks submitted ahead per worker (bounds driver memo
 MAX_POOL_RESTARTS = 3  # worker-process deaths survived by the processes executor
 
 
-# Preloaded by the forkserver, so that each worker starts with them imported.
-WORKER_PRELOAD = (
-    "sim.parallel.tasks",
-    "sim.experiments.closedloop",
-    "sim.experiments.openloop",
-    "sim.experiments.calibration",
-)
+# Preloaded by the forkserver, so that each worker starts with them imported: the tasks and
+# every experiment that sweeps may run.
+WORKER_PRELOAD = ("sim.parallel.tasks", *(e.module for e in sweepable().values()))
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from sim.parallel.tasks import (
     plan_tasks,
     result_row,
     results_table,
+    splits_trials,
     trial_part,
 )
 
@@ -511,12 +512,12 @@ def _run_tasks(sweep, run, plan, tasks, executor, client, log, finished) -> tupl
 
 def _work(sweep: Sweep):
     """The work of a task, for progress: its trials (closed loop) or 1."""
-    return (lambda t: t.trials) if sweep.experiment == "closedloop" else (lambda t: 1)
+    return (lambda t: t.trials) if splits_trials(sweep.experiment) else (lambda t: 1)
 
 
 def _progress(sweep: Sweep, tasks: list[Task], done: dict) -> Progress:
     work = _work(sweep)
-    unit = "trials" if sweep.experiment == "closedloop" else "tasks"
+    unit = "trials" if splits_trials(sweep.experiment) else "tasks"
     finished = sum(work(t) for t in tasks if t.task_id in done)
     return Progress(len(tasks), sum(work(t) for t in tasks), len(done), finished, unit)
 

@@ -8,7 +8,7 @@ leaves unset (e.g. closed-loop `rho`) or that `[params]` sets to a word for a li
 list (`all`, `paper` for `interface`, as on the command line) stands for its names where
 it is written: in a `[grid]` list, in place; in a zip group, its row is repeated for each
 name, the group's other values alike. Keys, kinds, defaults and valid ranges are the
-experiment's option table (`OPTIONS` of `sim.experiments.<experiment>`), and each point's
+experiment's option table (`OPTIONS` of its module, `sim.experiments.registry`), and each point's
 config is built by the experiment's own `config_from`: a sweep accepts exactly what
 `composim <experiment>` accepts, one value per grid point. What the file leaves to
 defaults is said in `Sweep.notes`, which `run_sweep` writes to stderr.
@@ -33,20 +33,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sim.errors import UsageError
-from sim.experiments import calibration, closedloop, openloop
+from sim.experiments.registry import sweepable
 from sim.io.rundir import to_toml
 from sim.options import INTEGER, NAME, NUMBER, Option
 
 TOP_LEVEL_KEYS = ("experiment", "params", "grid", "zip")
 
 
-# Each experiment's option table and config builder: the one source of keys and defaults.
-EXPERIMENT_OPTIONS = {
-    "openloop": (openloop.OPTIONS, openloop.config_from),
-    "closedloop": (closedloop.OPTIONS, closedloop.config_from),
-    "calibration": (calibration.OPTIONS, calibration.config_from),
-}
-EXPERIMENTS = ("openloop", "closedloop", "calibration")
+# Each experiment's option table and config builder, of every experiment that sweeps may run
+# (`sim.experiments.registry`): the one source of keys and defaults.
+EXPERIMENT_OPTIONS = {name: (e.options, e.config_from) for name, e in sweepable().items()}
+EXPERIMENTS = tuple(EXPERIMENT_OPTIONS)
 
 
 def parameters(experiment: str) -> tuple[Option, ...]:
@@ -69,8 +66,8 @@ class GridPoint:
     Attributes:
         index: Position in grid order.
         params: Resolved value of every parameter of the experiment, in column order.
-        config: The single-condition ClosedLoopConfig, OpenLoopConfig or
-            CalibrationStudyConfig that `composim <experiment>` builds from these values.
+        config: The single-condition config (ClosedLoopConfig, OpenLoopConfig, ...) that
+            `composim <experiment>` builds from these values.
     """
 
     index: int
@@ -84,7 +81,7 @@ class Sweep:
 
     Attributes:
         path: The sweep file.
-        experiment: openloop | closedloop | calibration.
+        experiment: A sweepable experiment of the registry (openloop, closedloop, ...).
         resolved: The canonical resolved sweep (every default written): experiment, params,
             grid and zip, as a sweep file would state them.
         axes: Keys of each axis, in grid order (a zip group is one axis of several keys).

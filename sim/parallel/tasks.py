@@ -1,7 +1,9 @@
 """The tasks of a sweep: a grid point and, for the closed loop, a range of its trials.
 
-A closed-loop grid point is one condition; its trials are split into tasks of at most
-`chunk_trials` trials. An open-loop or calibration grid point is one task. A task is a small
+How a grid point runs is its experiment's registry entry (`sim.experiments.registry`). A
+closed-loop grid point (an experiment whose trials are split) is one condition; its trials
+are split into tasks of at most `chunk_trials` trials. An open-loop or calibration grid
+point (an experiment of rows) is one task. A task is a small
 frozen dataclass (grid point config, trial range); its result is small: the exact integer
 totals of its trials (`ConditionTotals`) or the point's rows, plus the per-trial outcomes
 when they are written as a Parquet part. Trials are a pure function of (seed, trial index),
@@ -16,6 +18,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from sim.experiments.registry import sweepable
+from sim.experiments.rows import is_count
 from sim.model.outcomes import OUTCOME_COLUMNS, ConditionTotals, TrialOutcomes
 from sim.parallel.sweepfile import GridPoint, Sweep
 
@@ -27,7 +31,7 @@ class Task:
     Attributes:
         task_id: Zero-padded position in the plan (names the task and part files).
         point: Grid point index.
-        experiment: openloop | closedloop | calibration.
+        experiment: The name of a sweepable experiment of the registry.
         config: The grid point's single-condition config.
         first_trial: First trial index of the range (closed loop).
         trials: Trials in the range (closed loop; 0 for a whole-point task).
@@ -63,8 +67,9 @@ def plan_tasks(sweep: Sweep, chunk_trials: int, with_trials: bool = True) -> lis
     if chunk_trials < 1:
         raise ValueError("chunk_trials must be at least 1")
     spans: list[tuple[GridPoint, int, int]] = []
+    per_trial = splits_trials(sweep.experiment)
     for p in sweep.points:
-        if sweep.experiment == "closedloop":
+        if per_trial:
             n = p.config.trials
             spans.extend((p, s, min(chunk_trials, n - s)) for s in range(0, n, chunk_trials))
         else:
@@ -78,15 +83,20 @@ def plan_tasks(sweep: Sweep, chunk_trials: int, with_trials: bool = True) -> lis
             config=p.config,
             first_trial=start,
             trials=n,
-            with_trials=with_trials and sweep.experiment == "closedloop",
+            with_trials=with_trials and per_trial,
         )
         for i, (p, start, n) in enumerate(spans)
     ]
 
 
+def splits_trials(experiment: str) -> bool:
+    """Whether a grid point of `experiment` is split into tasks of trials (closed loop)."""
+    return sweepable()[experiment].sweep.per_trial
+
+
 def trial_conditions(task: Task) -> int:
     """The closed-loop trial-conditions a task runs (0 for the other experiments)."""
-    if task.experiment != "closedloop":
+    if not splits_trials(task.experiment):
         return 0
     return task.trials * len(task.config.conditions())
 
@@ -111,32 +121,21 @@ def execute_task(task: Task, compiled: bool = False) -> TaskResult:
         "first_trial": task.first_trial,
         "trials": task.trials,
     }
-    c = task.config
+    experiment = sweepable()[task.experiment]
+    run = experiment.runner()
     outcomes = None
-    if task.experiment == "closedloop":
-        from sim.experiments.closedloop import run_closedloop
-
-        result = run_closedloop(c, first_trial=task.first_trial, trials=task.trials)
+    if experiment.sweep.per_trial:
+        result = run(task.config, first_trial=task.first_trial, trials=task.trials)
         (outcomes,) = result.outcomes
         record["totals"] = asdict(ConditionTotals.of(outcomes))
         if not task.with_trials:
             outcomes = None
-    elif task.experiment == "openloop":
-        from sim.experiments.openloop import run_openloop
-
-        record["rows"] = run_openloop(c)
     else:
-        from sim.experiments.calibration import run_calibration_study
-
-        record["rows"] = run_calibration_study(c)
+        record["rows"] = run(task.config)
     return TaskResult(record=record, outcomes=outcomes, version=__version__)
 
 
 TOTALS_FIELDS = tuple(ConditionTotals.__dataclass_fields__)
-
-
-def _is_count(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def _is_scalar(value) -> bool:
@@ -150,8 +149,9 @@ def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str 
     trial range, the sweep's config hash, and results of the right shape. Closed-loop
     totals must be counts that `task.trials` trials of the scenario can have, every
     relation between them holding (`check_totals`); open-loop and calibration rows are one
-    row of plain values with the experiment's columns, whose parameters are the grid
-    point's and whose shares, probabilities and correlations are in their ranges.
+    row of plain values whose parameters are the grid point's, and which the experiment's
+    own check accepts (its columns, and shares, probabilities and correlations in their
+    ranges: `Experiment.check_row`).
     """
     if not isinstance(record, dict):
         return "not a JSON object"
@@ -160,7 +160,7 @@ def check_record(task: Task, point: GridPoint, record, config_hash: str) -> str 
     for key, value in zip(keys, expected, strict=True):
         if record.get(key) != value or type(record.get(key)) is not type(value):
             return f"its {key} is not this sweep's task's"
-    if task.experiment == "closedloop":
+    if splits_trials(task.experiment):
         return _check_totals(task, record.get("totals"))
     return _check_rows(task, point, record.get("rows"))
 
@@ -228,7 +228,7 @@ def check_totals(totals, trials: int, scenario) -> str | None:
     """
     if not isinstance(totals, dict) or set(totals) != set(TOTALS_FIELDS):
         return f"totals: expected the fields {', '.join(TOTALS_FIELDS)}"
-    bad = [k for k in TOTALS_FIELDS if not _is_count(totals[k])]
+    bad = [k for k in TOTALS_FIELDS if not is_count(totals[k])]
     if bad:
         return f"totals.{bad[0]}: not a non-negative integer"
     t = ConditionTotals(**totals)
@@ -291,104 +291,12 @@ def _check_rows(task: Task, point: GridPoint, rows) -> str | None:
     for key, value in point.params.items():
         if key in row and row[key] != value:
             return f"rows: its {key} is not the grid point's"
-    if task.experiment == "openloop":
-        return _check_openloop_row(point.config, row)
-    return _check_calibration_row(point.config, row)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _is_fraction(value) -> bool:
-    return _is_number(value) and 0.0 <= value <= 1.0
-
-
-def _is_share(value, count: int) -> bool:
-    """A fraction of `count` samples, k / count, as `np.mean` of booleans gives it."""
-    return _is_fraction(value) and round(value * count) / count == value
-
-
-def _fields(row: dict, expected: dict[str, tuple]) -> str | None:
-    """Why `row` does not have exactly the keys of `expected`, each of the kind that the
-    check beside it accepts, or None. A check is (test, what it accepts, nested keys)."""
-    if set(row) != set(expected):
-        odd = sorted(set(row) ^ set(expected))[0]
-        what = "missing" if odd in expected else "not a column of this experiment"
-        return f"rows: '{odd}' is {what}"
-    for key, (test, what, keys) in expected.items():
-        value = row[key]
-        if keys is None:
-            values = [value]
-        elif not isinstance(value, dict) or set(value) != set(keys):
-            return f"rows: {key}: expected the keys {', '.join(keys)}"
-        else:
-            values = list(value.values())
-        if not all(test(v) for v in values):
-            return f"rows: {key}: expected {what}"
-    return None
-
-
-def _check_openloop_row(config, row: dict) -> str | None:
-    """An open-loop row: its coverages are shares of `samples` held-out samples, its
-    probabilities, scores and correlation in their ranges (`evaluate_with_details`)."""
-    n = config.samples
-    share = (lambda v: _is_share(v, n), f"a share of the {n} samples")
-    prob = (_is_fraction, "a number in [0, 1]")
-    return _fields(
-        row,
-        {
-            "rho": (_is_number, "a number", None),
-            "horizon": (_is_number, "a number", None),
-            "interface": (lambda v: isinstance(v, str), "a name", None),
-            "variance": (lambda v: _is_number(v) and not v < 0, "a number >= 0", None),
-            "coverage": (*share, config.levels),
-            "analytic_coverage": (lambda v: v is None or prob[0](v), prob[1], config.levels),
-            "nll": (_is_number, "a number", None),
-            "brier": (*prob, None),
-            "ece": (*prob, None),
-            "component_coverage": (*share, ("position", "velocity")),
-            "achieved_rho": (
-                lambda v: _is_number(v) and not abs(v) > 1.0,
-                "a correlation in [-1, 1]",
-                None,
-            ),
-        },
-    )
-
-
-def _check_calibration_row(config, row: dict) -> str | None:
-    """A calibration row: the fraction of `reps` repetitions within tolerance, and
-    quantiles of coverages (`run_calibration_study`)."""
-    from sim.experiments.calibration import QUANTILES
-
-    reps = config.reps
-    prob = (_is_fraction, "a number in [0, 1]")
-    return _fields(
-        row,
-        {
-            "rho": (_is_number, "a number", None),
-            "n_cal": (_is_count, "an integer", None),
-            "reps": (_is_count, "an integer", None),
-            "tolerance": (_is_number, "a number", None),
-            "fraction_within_tolerance": (
-                lambda v: _is_share(v, reps),
-                f"a share of the {reps} repetitions",
-                None,
-            ),
-            "analytic_coverage_quantiles": (
-                lambda v: v is None or _is_fraction(v),
-                "a number in [0, 1] or null",
-                QUANTILES,
-            ),
-            "test_coverage_quantiles": (*prob, QUANTILES),
-        },
-    )
+    return sweepable()[task.experiment].check_row(point.config, row)
 
 
 def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict:
     """The tidy row of a grid point: its parameters, then the experiment's result columns."""
-    if sweep.experiment == "closedloop":
+    if splits_trials(sweep.experiment):
         totals = sum((ConditionTotals(**r["totals"]) for r in record_parts), ConditionTotals())
         if totals.trials != point.config.trials:
             raise RuntimeError(f"grid point {point.index}: {totals.trials} trials were summed")

@@ -10,6 +10,7 @@ parent carries the flip), so "below" is a smaller y.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -185,3 +186,16 @@ def hatch(x_range, y_range, ppu: float, line_px: float = 3.0) -> tuple[np.ndarra
     strips[:, 0, 0], strips[:, 1, 0] = x0 + inset, x1 - inset
     strips[:, :, 1] = ys[:, None]
     return strips, radius
+
+
+def dashes(points, dash: float, gap: float | None = None) -> list[list[list[float]]]:
+    """A polyline cut into dashes of length `dash` (scene units), `gap` apart (default: dash)."""
+    gap = dash if gap is None else gap
+    out = []
+    pts = np.asarray(points, dtype=float)
+    for a, b in itertools.pairwise(pts):
+        length = float(np.hypot(*(b - a)))
+        for s in np.arange(0.0, length, dash + gap):
+            u, v = s / length, min(s + dash, length) / length
+            out.append([(a + u * (b - a)).tolist(), (a + v * (b - a)).tolist()])
+    return out

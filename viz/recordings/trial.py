@@ -2,39 +2,40 @@
 
 Entities (SPEC section 8 first; <i> is the interface name with ':' written as '_'):
 
-    world/zone                  conflict zone at the crossing: outline, fill, label, and the
-                                same |y| <= r beside the prediction bands (static)
-    world/obstacle              true obstacle box, per step (hover: y, v)
+    world/zone                  conflict zone at the crossing, and the same |y| <= r
+                                behind the prediction bands (static)
+    world/obstacle              true obstacle box, per step
     world/obstacle/estimate     published position y_hat and velocity v_hat (arrow: 1 s)
-    world/<i>/robot             the robot driven by interface <i> (hover: x, decision, risk,
-                                tau, predicted mean and std)
-    world/<i>/prediction        predicted obstacle position at the crossing: mean (point) and
-                                central 95% interval (box), drawn beside the obstacle's lane at
-                                x = 0.55 + 0.24 k m (hover: mean, std, interval, risk, tau);
-                                cleared once the run has ended
-    risk/<i>                    conflict risk q (Scalars); risk/<i>/collision marks the step
-                                whose move collided
-    risk/alpha                  the threshold alpha (Scalars)
-    decision/<i>                go (1) / stop (0): Scalars and TextLog per step, and
-                                StateChange lanes (one more row: arrived / timed out)
+    world/<i>/robot             the robot driven by interface <i>: box, dot in its slot;
+                                /state a ring in the state's colour (go, committed, stop,
+                                arrived, timed out), /move an arrow on the steps it moves,
+                                /collided a cross from the step after its collision on
+    world/<i>/prediction        the interval the rule tests, the predicted Y's alpha and
+                                1 - alpha quantiles at the crossing, outlined in the
+                                decision's colour, and its mean; /q the risk q over it;
+                                left of the start, cleared once the run has ended
+    world/<i>/collision         at the step whose move collided: both boxes where the
+                                move left them (dashed) and a cross where they overlap
+    risk/<i>                    log10(q / alpha) on the steps that tested q (not once
+                                committed); risk/<i>/collision at the collision step
+    risk/alpha                  the threshold, log10(q / alpha) = 0
+    decision/<i>                go (1) / stop (0) (Scalars)
     errors/true_covariance      95% ellipse of the true joint law of (e_p, e_v) (static)
-    errors/<i>/covariance       95% ellipse of the joint law <i> assumes at this step's tau
+    errors/<i>/covariance       95% ellipse of the (e_p, e_v) law <i> composes at this
+                                step's tau (none for an empirical law: conformal)
     errors/sample               this step's error sample (e_p, e_v)
 
-and beside them: world/lanes (lanes, start, goal), world/grid (1 m grid, tick labels, the
-legend), world/<i>/collision (a cross
-where the boxes first overlapped, and its label, from that step on), outcome/<i> (TextLog
-at the end), errors/axes (axes, grid, ticks, the legend), errors/history (every sample
-so far), decisions/... (the decision chart, viz.recordings.trial_decisions), key and
-key_plots (the description panel). Styles (colours, widths, draw order) are logged on the
-rows themselves rather than as static chunks: fewer chunks, a faster file.
+and beside them: world/lanes (lanes, start, goal, the commit line), world/grid (grid and
+tick labels), values (this step's numbers of every interface, a table), log (the decision
+log, in the worlds' order), outcome/<i> (TextLog at the end), errors/axes, errors/history
+(every sample so far), decisions/... (the decision chart, viz.recordings.trial_decisions),
+key and key_plots (the description panel).
 
 Rows are per step on the `step` (sequence) and `sim_time` (duration) timelines, positions at
 the start of the step, as in the step table of `composim trial`; one more row, at step n
-(the number of steps the run took), holds where the run ended (the robot on the goal line
-after an arrival). The flips that make y point up are logged at every step: `rerun rrd
-split` drops static transforms. The viz package only reads the runs; every number comes
-from the step records.
+(the number of steps the run took), holds where the run ended. The flips that make y point
+up are logged at every step: `rerun rrd split` drops static transforms. Every number comes
+from the step records (viz.recordings.world_marks draws them).
 """
 
 from __future__ import annotations
@@ -48,20 +49,14 @@ import rerun as rr
 
 from sim.experiments.closedloop import outcome_dict
 from viz.recordings import marks
+from viz.recordings import world_marks as wm
 from viz.recordings.palette import (
     ALPHA,
     COLLISION,
     ESTIMATE,
-    LANE,
-    STATE_COLORS,
-    STATES,
-    TEXT,
     TRUTH,
-    ZONE,
-    ZONE_EDGE,
     interface_color,
     packed,
-    rgba32,
 )
 from viz.recordings.rerun_io import (
     application_id_of,
@@ -74,16 +69,17 @@ from viz.recordings.rerun_io import (
 from viz.recordings.trial_decisions import log_decisions, run_states
 from viz.recordings.trial_layout import key_markdown, key_plots_markdown, trial_blueprint
 from viz.recordings.trial_scene import (
-    BAND_HALF_WIDTH,
     ELLIPSE_SCALE,
-    INTERVAL_LEVEL,
-    RISK_ZOOM,
+    Q_LABEL_ROWS,
+    RISK_FLOOR,
     TrialScene,
+    assumed_covariances,
 )
+from viz.recordings.trial_static import log_errors_static, log_world_static
+from viz.recordings.trial_values import log_decision_log, log_values
 
 APPLICATION_ID = "composim_trial"
 ELLIPSE_POINTS = 64
-MAX_DRAWN_HALF_WIDTH = 100.0  # an infinite conformal interval is drawn this wide [m]
 
 
 def ellipse_strip(cov: np.ndarray, scale: float = ELLIPSE_SCALE, n: int = ELLIPSE_POINTS):
@@ -105,7 +101,7 @@ def outcome_text(outcome: dict) -> str:
         head = "swept collision only (boxes crossed within a step)"
     else:
         head = "no collision"
-    end = "timed out" if outcome["timed_out"] else "reached the goal"
+    end = "timed out" if outcome["timed_out"] else "arrived"
     return (
         f"outcome: {head}; {outcome['stop_steps']} stop steps; {end} after "
         f"{outcome['completion_time_s']:g} s"
@@ -133,28 +129,39 @@ def record_trial(path: Path, replay) -> None:
 
 def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
     names = list(replay.runs)
-    dt = replay.scenario.dt
     _log_properties(log, replay, names, outcomes)
     # The obstacle, its estimate and the error samples are the same under every interface
     # (matched worlds): take them from the longest run.
     longest = max(replay.runs.values(), key=lambda run: len(run.steps))
     n = len(longest.steps)
-    steps, t = run_index(longest, dt, end=True)
+    steps, t = run_index(longest, replay.scenario.dt, end=True)
     for parent in ("world", "errors", "decisions"):
         log.send_columns(parent, *flip_y_columns(steps, t))
-    _log_world_static(log, replay, scene, names)
-    _log_errors_static(log, replay, scene, names)
+    log_world_static(log, replay, scene)
+    log_errors_static(log, replay, scene)
     _log_obstacle(log, replay, longest)
     index = step_index(steps[:n], t[:n])
     log.send_columns(
         "risk/alpha",
         indexes=index,
         columns=[
-            *rr.Scalars.columns(scalars=np.full(n, replay.alpha)),
-            *series_style(n, ALPHA, f"alpha = {replay.alpha:g}", 1.5),
+            *rr.Scalars.columns(scalars=np.zeros(n)),
+            *series_style(n, ALPHA, f"threshold q = alpha = {replay.alpha:g}", 1.5),
         ],
     )
+    _log_samples(log, longest, index)
+    for i, (name, run) in enumerate(replay.runs.items()):
+        _log_interface(log, replay, name, run, outcomes[name], n, scene, i)
+    log_values(log, replay, outcomes, steps, t)
+    log_decision_log(log, replay, outcomes)
+    log_decisions(log, replay, scene, outcomes)
+    for entity, text in (("key", key_markdown(replay)), ("key_plots", key_plots_markdown(replay))):
+        log.log(entity, rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+
+def _log_samples(log, longest, index) -> None:
     e = np.column_stack([longest.column("e_p"), longest.column("e_v")])
+    n = len(e)
     log.send_columns(
         "errors/sample",
         indexes=index,
@@ -162,7 +169,7 @@ def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
             positions=e,
             colors=packed(TRUTH, n),
             radii=np.full(n, 0.022, np.float32),
-            draw_order=np.full(n, 6.0, np.float32),
+            draw_order=np.full(n, 9.0, np.float32),
         ),
     )
     history = np.concatenate([e[: k + 1] for k in range(n)])
@@ -178,11 +185,6 @@ def _log_trial(log, replay, scene: TrialScene, outcomes: dict) -> None:
             ),
         ],
     )
-    for i, (name, run) in enumerate(replay.runs.items()):
-        _log_interface(log, replay, name, run, outcomes[name], n, scene, i)
-    log_decisions(log, replay, scene, outcomes)
-    for entity, text in (("key", key_markdown(replay)), ("key_plots", key_plots_markdown(replay))):
-        log.log(entity, rr.TextDocument(text, media_type="text/markdown"), static=True)
 
 
 def run_index(run, dt: float, *, end: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -222,9 +224,6 @@ def _log_properties(log, replay, names, outcomes) -> None:
     )
 
 
-# ----------------------------------------------------------------------------- world
-
-
 def robot_slot(replay, i: int) -> tuple[float, float, float]:
     """(dx, dy, radius) [m] of interface i's dot inside its robot's box.
 
@@ -240,65 +239,7 @@ def robot_slot(replay, i: int) -> tuple[float, float, float]:
     col, row = i % cols, i // cols
     dx = (col - 0.5 * (cols - 1)) * pitch
     dy = (0.5 * (rows - 1) - row) * pitch
-    return dx, dy, 0.36 * pitch
-
-
-def _log_world_static(log, replay, scene: TrialScene, names) -> None:
-    scenario, r = replay.scenario, replay.radius
-    w, ppu = scenario.collision_half_width, scene.world_ppu
-    x0, x1 = scene.band_x[0] - 0.16, scene.band_x[-1] + 0.16
-    zone = rr.Boxes2D(
-        centers=[[0.0, 0.0]], half_sizes=[[w, r]], colors=[ZONE_EDGE], radii=0.01, draw_order=1.0
-    )
-    # the zone's fill, and the same |y| <= r beside the prediction bands
-    fill, radius = marks.hatch((-w, w), (-r, r), ppu)
-    beside, _ = marks.hatch((x0, x1), (-r, r), ppu)
-    fill = rr.LineStrips2D(
-        np.concatenate([fill, beside]), radii=radius, colors=[ZONE], draw_order=-5.0
-    )
-    text = "conflict zone"
-    label = marks.Labels().add([marks.right_of(x1, r + 0.12, text, ppu)], [text])
-    log.log("world/zone", zone, fill, label.points(), static=True)
-    _log_lanes(log, replay, scene)
-    entries = [(name, interface_color(name, i)) for i, name in enumerate(names)]
-    entries += [("obstacle (truth)", TRUTH), ("its estimate", ESTIMATE)]
-    widest = max(marks.text_width(text, ppu) for text, _ in entries)
-    x_legend = scene.world_x[0] + 0.6 + 0.5 * widest
-    legend = marks.Labels().legend(entries, x_legend, scene.world_y[1] - 0.15, ppu)
-    _log_world_grid(log, scene, legend)
-
-
-def _log_lanes(log, replay, scene: TrialScene) -> None:
-    scenario = replay.scenario
-    lanes = rr.LineStrips2D(
-        [
-            [[scenario.robot_start_x, 0.0], [scenario.goal_x, 0.0]],
-            [[0.0, scene.world_y[0] + 0.6], [0.0, scene.world_y[1]]],
-            [[scenario.goal_x, -0.35], [scenario.goal_x, 0.35]],
-        ],
-        radii=[0.01, 0.01, 0.025],
-        colors=[LANE, LANE, TEXT],
-        draw_order=0.0,
-    )
-    start = marks.centred_on(scenario.robot_start_x, 0.36, scene.world_ppu)
-    labels = marks.Labels().add([start, [scenario.goal_x, -0.4]], ["start", "goal"])
-    log.log("world/lanes", lanes, labels.points(), static=True)
-
-
-def _log_world_grid(log, scene: TrialScene, labels: marks.Labels) -> None:
-    """The 1 m grid, its tick labels and axis names, and the legend (`labels`), one entity."""
-    (x0, x1), (y0, y1) = scene.world_x, scene.world_y
-    ppu = scene.world_ppu
-    xs = np.arange(np.ceil(x0), np.floor(x1) + 1)
-    ys = np.arange(np.ceil(y0 + 0.7), np.floor(y1 - 0.2) + 1)
-    labels.axis(xs=xs, ys=ys, x_at=x0 + 0.4, y_at=y0 + 0.3, ppu=ppu)
-    names_at = [
-        marks.centred_on(x1 - 0.3, y0 + 0.55, ppu),
-        marks.centred_on(x0 + 0.3, y1 - 0.3 - marks.legend_height(0, ppu), ppu),
-    ]
-    labels.add(names_at, ["x [m]", "y [m]"], marks.AXIS_TEXT)
-    grid = marks.grid(xs, ys, (x0, x1), (y0, y1), radius=0.006)
-    log.log("world/grid", grid, labels.points(draw_order=20.0), static=True)
+    return dx, dy, 0.3 * pitch
 
 
 def _log_obstacle(log, replay, longest) -> None:
@@ -359,18 +300,45 @@ def _log_interface(log, replay, name, run, outcome, end_step, scene, i) -> None:
     dt = replay.scenario.dt
     steps, t = run_index(run, dt, end=True)
     n = len(run.steps)
-    index = step_index(steps[:n], t[:n])
-    _log_robot(log, replay, e, name, run, outcome, i)
-    _log_prediction(log, replay, e, name, run, scene.band_x[i], interface_color(name, i))
-    log.send_columns(
-        f"risk/{e}",
-        indexes=index,
-        columns=[
-            *rr.Scalars.columns(scalars=run.column("risk")),
-            *series_style(n, interface_color(name, i), name, risk_width(replay, name)),
-        ],
+    color = interface_color(name, i)
+    _log_robot(log, replay, e, run, outcome, i)
+    states = run_states(run, outcome)
+    wm.log_band(
+        log,
+        f"world/{e}/prediction",
+        step_index(steps[:n], t[:n]),
+        scene.band_x[i],
+        run.column("decision_lo"),
+        run.column("decision_hi"),
+        run.column("pred_mean"),
+        states[:n],
+        run.column("risk"),
+        color=color,
+        q_at=scene.q_label_y[i % Q_LABEL_ROWS],
     )
-    _log_decision_log(log, replay, e, name, run, outcome, interface_color(name, i))
+    # the run is over: its prediction goes (the obstacle moves on)
+    log.send_columns(
+        f"world/{e}/prediction",
+        indexes=step_index([n], [np.round(n * dt, 9)]),
+        columns=rr.Clear.columns(is_recursive=[True]),
+    )
+    tested = ~run.column("committed", bool)
+    wm.log_risk(
+        log,
+        f"risk/{e}",
+        steps[:n][tested],
+        t[:n][tested],
+        run.column("risk")[tested],
+        replay.alpha,
+        floor=RISK_FLOOR,
+        color=color,
+        name=name,
+    )
+    log.send_columns(
+        f"decision/{e}",
+        indexes=step_index(steps[:n], t[:n]),
+        columns=rr.Scalars.columns(scalars=run.column("go", bool).astype(np.float64)),
+    )
     log.send_columns(
         f"outcome/{e}",
         indexes=step_index([end_step], [np.round(end_step * dt, 9)]),
@@ -379,255 +347,98 @@ def _log_interface(log, replay, name, run, outcome, end_step, scene, i) -> None:
             level=["ERROR" if outcome["collided"] else "INFO"],
         ),
     )
-    _log_assumed_ellipses(log, replay, e, name, run, index, i)
-    _log_collision(log, replay, e, name, run, outcome, scene.world_ppu)
+    _log_assumed_ellipses(log, run, e, color, step_index(steps[:n], t[:n]), i)
+    _log_collision(log, replay, e, name, run, outcome, scene, i)
 
 
-def _log_robot(log, replay, e: str, name: str, run, outcome: dict, i: int) -> None:
-    """Per step: the robot's box, its dot, and the step's numbers; then where it ended."""
+def _log_robot(log, replay, e: str, run, outcome: dict, i: int) -> None:
+    """Per step: the robot's box, dot, state and move; then where it ended."""
     steps, t = run_index(run, replay.scenario.dt, end=True)
     n = len(run.steps)
     x = np.append(run.column("robot_x"), run.steps[-1].robot_x_after)
-    centres = np.column_stack([x, np.zeros(n + 1)])
-    half = 0.5 * replay.scenario.collision_half_width
-    dx, dy, dot = robot_slot(replay, i)
-    color = interface_color(name, i)
-    for rows, values in (
-        (
-            slice(0, n),
-            {
-                "decision": [_decision_word(s, replay) for s in run.steps],
-                "risk": run.column("risk"),
-                "tau_s": run.column("tau"),
-                "pred_mean_m": run.column("pred_mean"),
-                "pred_std_m": run.column("pred_std"),
-            },
-        ),
-        # the end row: no decision is taken there (the hover keeps the last step's numbers)
-        (slice(n, n + 1), {"decision": ["timed out" if outcome["timed_out"] else "arrived"]}),
-    ):
-        k = len(x[rows])
-        log.send_columns(
-            f"world/{e}/robot",
-            indexes=step_index(steps[rows], t[rows]),
-            columns=[
-                *rr.Boxes2D.columns(
-                    centers=centres[rows],
-                    half_sizes=np.full((k, 2), half),
-                    colors=packed(color, k),
-                    radii=np.full(k, 0.012, np.float32),
-                    draw_order=np.full(k, 6.0 + 0.1 * i, np.float32),
-                ),
-                *rr.Points2D.columns(
-                    positions=centres[rows] + np.array([dx, dy]),
-                    colors=packed(color, k),
-                    radii=np.full(k, dot, np.float32),
-                    draw_order=np.full(k, 6.5 + 0.1 * i, np.float32),
-                ),
-                *rr.AnyValues.columns(x_m=x[rows], **values),
-            ],
-        )
-
-
-def _decision_word(step, replay) -> str:
-    if step.go and step.robot_x > replay.scenario.commit_x:
-        return "go (committed)"
-    return "go" if step.go else "stop"
-
-
-def _log_prediction(log, replay, e: str, name: str, run, band_x: float, color) -> None:
-    dt = replay.scenario.dt
-    steps, t = run_index(run, dt)
-    n = len(steps)
-    interface = replay.interfaces[name]
-    tau, mean = run.column("tau"), run.column("pred_mean")
-    prediction = interface.predict(run.column("y_hat"), run.column("v_hat"), tau)
-    lo, hi = (np.asarray(v, dtype=float) for v in prediction.central_interval(INTERVAL_LEVEL))
-    half = np.minimum(0.5 * (hi - lo), MAX_DRAWN_HALF_WIDTH)  # its own law's (conformal too)
-    half = np.where(np.isfinite(half), half, MAX_DRAWN_HALF_WIDTH)
-    centre = np.column_stack([np.full(n, band_x), mean])
-    log.send_columns(
-        f"world/{e}/prediction",
-        indexes=step_index(steps, t),
-        columns=[
-            *rr.Points2D.columns(
-                positions=centre,
-                colors=packed(color, n),
-                radii=np.full(n, 0.05, np.float32),
-                draw_order=np.full(n, 3.0, np.float32),
-            ),
-            *rr.Boxes2D.columns(
-                centers=centre,
-                half_sizes=np.column_stack([np.full(n, BAND_HALF_WIDTH), half]),
-                colors=packed(color, n),
-                radii=np.full(n, 0.012, np.float32),
-                draw_order=np.full(n, 2.0, np.float32),
-            ),
-            *rr.AnyValues.columns(
-                mean_m=mean,
-                std_m=run.column("pred_std"),
-                interval_lo_m=lo,
-                interval_hi_m=hi,
-                risk=run.column("risk"),
-                tau_s=tau,
-            ),
-        ],
-    )
-    # the run is over: its prediction goes (the obstacle moves on)
-    log.send_columns(
-        f"world/{e}/prediction",
-        indexes=step_index([n], [np.round(n * dt, 9)]),
-        columns=rr.Clear.columns(is_recursive=[False]),
-    )
-
-
-def _log_decision_log(log, replay, e: str, name: str, run, outcome: dict, color) -> None:
-    """decision/<i>: a series (1 go, 0 stop), a text line per step, and go/stop lanes."""
-    commit_x = replay.scenario.commit_x
-    text, level = [], []
-    for s in run.steps:
-        if s.go and s.robot_x > commit_x:
-            text.append(f"{name}: go, committed (x {s.robot_x:+.2f} m > {commit_x:g} m)")
-        elif s.go:
-            text.append(f"{name}: go, risk {s.risk:.4f} < alpha {replay.alpha:g}")
-        else:
-            text.append(f"{name}: STOP, risk {s.risk:.4f} >= alpha {replay.alpha:g}")
-        level.append("WARN" if not s.go else "INFO")
-        if s.collided:
-            text[-1] += f"; COLLISION after the move (x {s.robot_x_after:+.2f} m)"
-            level[-1] = "ERROR"
-    steps, t = run_index(run, replay.scenario.dt)
-    log.send_columns(
-        f"decision/{e}",
-        indexes=step_index(steps, t),
-        columns=[
-            *rr.Scalars.columns(scalars=run.column("go", bool).astype(np.float64)),
-            *rr.TextLog.columns(text=text, level=level),
-            *series_style(len(text), color, f"{name} go", 1.5),
-        ],
-    )
-    steps, t = run_index(run, replay.scenario.dt, end=True)
+    move = np.zeros((n + 1, 2))
+    move[:n, 0] = run.column("robot_x_after") - run.column("robot_x")
     states = run_states(run, outcome)
-    k = len(states)
-    log.send_columns(
-        f"decision/{e}",
-        indexes=step_index(steps, t),
-        columns=[
-            *rr.StateChange.columns(state=states),
-            # the lanes' colours, on every row: go green, stop red, arrived, timed out
-            *rr.StateConfiguration.columns(
-                values=list(STATES) * k,
-                colors=np.tile([rgba32(STATE_COLORS[v]) for v in STATES], k).astype(np.uint32),
-            ).partition(np.full(k, len(STATES))),
-        ],
+    wm.log_robot(
+        log,
+        f"world/{e}/robot",
+        step_index(steps, t),
+        np.column_stack([x, np.zeros(n + 1)]),
+        states,
+        half=0.5 * replay.scenario.collision_half_width,
+        color=interface_color(run.interface, i),
+        slot=robot_slot(replay, i),
+        order=i,
+        move=move,
+        values={"x_m": x, "decision": states},
     )
 
 
-def _log_assumed_ellipses(log, replay, e: str, name: str, run, index, i: int) -> None:
-    color = interface_color(name, i)
-    interface = replay.interfaces[name]
+def _log_assumed_ellipses(log, run, e: str, color, index, i: int) -> None:
+    covs = assumed_covariances(run)
+    if not np.isfinite(covs).all():
+        return  # an empirical law composes no covariance: nothing to draw
     cache: dict[bytes, np.ndarray] = {}  # most interfaces assume one law at every tau
     strips = []
-    for h in run.column("tau"):
-        c = interface.assumed_covariance(float(h))
+    for c in covs:
         key = c.tobytes()
         if key not in cache:
             cache[key] = ellipse_strip(c)
         strips.append(cache[key])
-    n = len(strips)
-    log.send_columns(  # one (n, k, 2) array: the SDK converts it without a Python loop
-        f"errors/{e}/covariance",
-        indexes=index,
-        columns=rr.LineStrips2D.columns(
-            strips=np.stack(strips),
-            colors=packed(color, n),
-            radii=np.full(n, 0.0045, np.float32),
-            draw_order=np.full(n, 4.0 + 0.1 * i, np.float32),
-        ),
-    )
+    wm.log_ellipses(
+        log, f"errors/{e}/covariance", index, np.stack(strips), color=color, radius=0.008,
+        order=4.0 + 0.1 * i,
+    )  # fmt: skip
 
 
-def _log_collision(log, replay, e: str, name: str, run, outcome: dict, ppu: float) -> None:
-    """A cross where the boxes first overlapped, and a label below the robots' lane."""
+def _log_collision(log, replay, e: str, name: str, run, outcome: dict, scene, i: int) -> None:
+    """The contact at the step whose move collided, then a cross on the robot."""
     first = outcome["first_collision_step"]
     if not outcome["collided"] or not 0 <= first < len(run.steps):
         return
     dt = replay.scenario.dt
     s = run.steps[first]
+    half = 0.5 * replay.scenario.collision_half_width
+    colliders = [m for m, o in replay_outcomes(replay).items() if o["collided"]]
+    text = f"{name} collides"
+    y_text = -replay.radius - 0.8 - 0.32 * colliders.index(name)
+    # centred (the text grows with no scale): it stays where it is in any window
+    anchor = marks.centred_on(0.5 * (half + replay.scenario.goal_x), y_text, scene.world_ppu)
+    after = first + 1
+    wm.log_contact(
+        log,
+        f"world/{e}/collision",
+        (first, round(first * dt, 9)),
+        (after, round(after * dt, 9)),
+        (s.robot_x_after, 0.0),
+        (0.0, s.obstacle_y_after),
+        half=half,
+        label=(anchor, text),
+    )
+    dx, dy, dot = robot_slot(replay, i)
+    steps, t = run_index(run, dt, end=True)
+    x = np.append(run.column("robot_x"), run.steps[-1].robot_x_after)[after:]
+    wm.log_collided_badge(
+        log,
+        f"world/{e}/robot/collided",
+        step_index(steps[after:], t[after:]),
+        np.column_stack([x + dx, np.full(len(x), dy)]),
+        1.6 * dot,
+    )
+    # on the risk plot: at this step's value
+    risk = float(wm.risk_ratio([s.risk], replay.alpha, RISK_FLOOR)[0])
     log.set_time("step", sequence=first)
     log.set_time("sim_time", duration=round(first * dt, 9))
-    x, y = s.robot_x_after, 0.5 * s.obstacle_y_after  # between the two boxes' centres
-    colliders = [n for n, o in replay_outcomes(replay).items() if o["collided"]]
-    text = f"collision: {name}, step {first}"
-    y_text = -0.45 - 0.32 * colliders.index(name)  # stacked: one line per collider
-    anchor = marks.right_of(replay.scenario.robot_start_x - 0.45, y_text, text, ppu)
-    log.log(
-        f"world/{e}/collision",
-        rr.LineStrips2D(marks.cross_strips(x, y, 0.13), colors=[COLLISION], radii=0.03),
-        marks.Labels().add([anchor], [text], COLLISION).points(),
-    )
-    # on the risk plot: at this step's risk, kept inside the zoomed range
     log.log(
         f"risk/{e}/collision",
-        rr.Scalars(min(max(s.risk, 0.0), 0.9 * RISK_ZOOM * replay.alpha)),
+        rr.Scalars(risk),
         rr.SeriesPoints(
             colors=[COLLISION],
             names=[f"{name}: collision (step {first})"],
             markers=["cross"],
-            marker_sizes=[8.0],
+            marker_sizes=[9.0],
         ),
     )
-
-
-def _log_errors_static(log, replay, scene: TrialScene, names) -> None:
-    law = replay.law
-    log.log(
-        "errors/true_covariance",
-        rr.LineStrips2D(
-            [ellipse_strip(law.covariance)], radii=0.011, colors=[(*TRUTH, 150)], draw_order=3.0
-        ),
-        static=True,
-    )
-    ex, ey = scene.errors_box
-    ppu = scene.errors_ppu
-    xs = marks.nice_ticks(-ex, ex, 5)
-    xs = xs[(xs > -ex) & (xs < ex)]
-    ys = marks.nice_ticks(-ey, ey, 5)
-    ys = ys[(ys > -ey) & (ys < ey)]
-    # the axes through the origin over a grid at the ticks, one entity
-    strips = np.concatenate(
-        [
-            [[[-ex, 0.0], [ex, 0.0]], [[0.0, -ey], [0.0, ey]]],
-            marks.grid_strips(xs, ys, (-ex, ex), (-ey, ey)),
-        ]
-    )
-    axes = rr.LineStrips2D(
-        strips,
-        radii=[0.003] * 2 + [0.0015] * (len(strips) - 2),
-        colors=[(120, 120, 120)] * 2 + [marks.GRID] * (len(strips) - 2),
-        draw_order=0.0,
-    )
-    labels = marks.Labels().axis(xs=xs, x_at=0.0, y_at=-ey, ppu=ppu)
-    # y ticks right of the e_v axis, clear of its name at the top
-    ys = [float(y) for y in ys if y and y < ey - 30.0 / ppu]
-    labels.add(
-        [marks.right_of(4.0 / ppu, y, marks.tick_text(y), ppu) for y in ys],
-        [marks.tick_text(y) for y in ys],
-        marks.AXIS_TEXT,
-    )
-    labels.add(
-        [
-            marks.left_of(ex, 10.0 / ppu, "e_p [m]", ppu),
-            marks.right_of(4.0 / ppu, ey - 8.0 / ppu, "e_v [m/s]", ppu),
-        ],
-        ["e_p [m]", "e_v [m/s]"],
-        marks.AXIS_TEXT,
-    )
-    entries = [(f"true law (rho {law.rho:+.2f})", TRUTH)]
-    entries += [(name, interface_color(name, i)) for i, name in enumerate(names)]
-    widest = max(marks.text_width(text, ppu) for text, _ in entries)
-    labels.legend(entries, scene.errors_x[0] + 0.5 * widest + 8.0 / ppu, ey, ppu)
-    log.log("errors/axes", axes, labels.points(draw_order=20.0), static=True)
 
 
 def series_style(n: int, color, name: str, width: float) -> list:
@@ -637,13 +448,3 @@ def series_style(n: int, color, name: str, width: float) -> list:
             colors=packed(color, n), names=[name] * n, widths=np.full(n, width, np.float32)
         )
     )
-
-
-def risk_width(replay, name: str) -> float:
-    """Line width of an interface's risk: where risks coincide, each line shows on a wider.
-
-    The view draws series in entity-path order, so the first in that order is the widest.
-    """
-    order = sorted(replay.runs, key=entity_name)
-    widths = np.linspace(5.0, 1.5, max(len(order), 2))
-    return float(widths[order.index(name)])

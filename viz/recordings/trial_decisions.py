@@ -24,9 +24,15 @@ from viz.recordings.trial_scene import LANE_LABEL_PX, TrialScene
 
 
 def run_states(run, outcome: dict) -> list[str]:
-    """The state of each step (go / stop), then how the run ended (arrived / timed out)."""
+    """The state of each step (go, committed, stop), then how the run ended (arrived,
+    timed out), as the step records say."""
     final = "timed out" if outcome["timed_out"] else "arrived"
-    return [("go" if s.go else "stop") for s in run.steps] + [final]
+    return [step_state(s) for s in run.steps] + [final]
+
+
+def step_state(s) -> str:
+    """go, committed (it goes whatever the risk) or stop, from a step record."""
+    return "committed" if s.committed else "go" if s.go else "stop"
 
 
 def lane_geometry(scene: TrialScene, i: int) -> tuple[float, float]:
@@ -68,7 +74,7 @@ def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
                 hover["state"].append(state)
                 hover["first_step"].append(first)
                 hover["last_step"].append(last)
-        text = f"{name}: {_lane_summary(outcomes[name])}"
+        text = f"{name}: {_lane_summary(outcomes[name], len(run.steps))}"
         anchor = marks.right_of(scene.chart_x[0], top - 0.5 * LANE_LABEL_PX / ppu, text, ppu)
         labels.add([anchor], [text], interface_color(name, i))
         o = outcomes[name]
@@ -97,16 +103,15 @@ def log_decisions(log, replay, scene: TrialScene, outcomes: dict) -> None:
     _log_cursor(log, replay, scene)
 
 
-def _lane_summary(outcome: dict) -> str:
+def _lane_summary(outcome: dict, steps: int) -> str:
+    """Collision, stop steps and the end, in steps (the chart's unit)."""
     head = (
-        f"collision at step {outcome['first_collision_step']}"
+        f"collides at step {outcome['first_collision_step']}"
         if outcome["collided"]
         else "no collision"
     )
-    end = (
-        "timed out" if outcome["timed_out"] else f"arrived after {outcome['completion_time_s']:g} s"
-    )
-    return f"{head}, {outcome['stop_steps']} stop steps, {end}"
+    end = f"timed out at {steps}" if outcome["timed_out"] else f"arrived at {steps}"
+    return f"{head}, {outcome['stop_steps']} stops, {end}"
 
 
 def _log_axis(log, replay, scene: TrialScene, labels: marks.Labels) -> None:
@@ -123,9 +128,8 @@ def _log_axis(log, replay, scene: TrialScene, labels: marks.Labels) -> None:
     entries = [(state, STATE_COLORS[state]) for state in STATES] + [("x collision", COLLISION)]
     x = scene.chart_x[0]
     for text, color in entries:
-        labels.add([marks.right_of(x, bottom - 38.0 / ppu, text, ppu)], [text], color)
-        x += marks.text_width(text, ppu) + 18.0 / ppu
-    labels.add([marks.left_of(scene.chart_x[1], bottom - 38.0 / ppu, "step", ppu)], ["step"])
+        labels.add([marks.right_of(x, bottom - 40.0 / ppu, text, ppu)], [text], color)
+        x += marks.text_width(text, ppu) + 2.0 * marks.PAD_PX / ppu + 2.0 / ppu
     gridlines = marks.grid(ticks + 0.5, [], scene.chart_x, (bottom, 0.0), radius=0.03)
     log.log("decisions/axis", gridlines, labels.points(), static=True)
 

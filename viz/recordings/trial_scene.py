@@ -1,10 +1,11 @@
 """Where things go in a trial recording: view sizes, scene bounds and scales, band positions.
 
-The default layout (trial_layout) is a tall world on the left, and on the right the error
-plane and the key above the risk plot and the decision chart. Its views' sizes at
-1600 x 900 fix each view's scale (`ppu`, pixels per scene unit), which places labels
-(viz.recordings.marks) and sizes the decision chart's lanes. Every number here is computed
-from the replay; nothing is simulated.
+The default layout (trial_layout) is two rows: the world, the error plane and the key
+above the step's values, the risk plot and the decision chart. Label offsets are in
+pixels while scenes are in metres: each view's scale (`ppu`, pixels per scene unit) is
+taken at the smallest window the layout is made for, 1280 x 720, so labels that clear
+each other there clear each other in any larger window (the scene grows, the text does
+not). Every number here is computed from the replay; nothing is simulated.
 """
 
 from __future__ import annotations
@@ -13,24 +14,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viz.recordings.marks import ellipse_strip, legend_height, text_width
+from viz.recordings.marks import ellipse_strip
 
-WINDOW_PX = (1600.0, 900.0)  # the default window (screenshots, README)
+WINDOW_PX = (1280.0, 720.0)  # the smallest window the layout holds in (labels placed at it)
 CHROME_PX = 72.0  # top bar and collapsed time panel
 TITLE_PX = 26.0  # a view's title bar (or a tab bar)
-WORLD_SHARE = 1.0 / 3.0  # of the window's width; the rest is the right-hand column
-BAND_X0, BAND_DX = 0.55, 0.24  # prediction bands beside the obstacle's lane [m]
-BAND_HALF_WIDTH = 0.08  # drawn half-width of a band [m]
-INTERVAL_LEVEL = 0.95  # central interval of the prediction drawn at the crossing
-RISK_ZOOM = 4.0  # the risk plot shows q in [0, RISK_ZOOM alpha]
+TOP_SHARE = 0.58  # of the height, for the world row
+WORLD_SHARE, ERRORS_SHARE = 0.5, 0.22  # of the width, in the top row (the key: the rest)
+VALUES_SHARE, RISK_SHARE = 0.40, 0.26  # of the width, in the bottom row (the chart: the rest)
+BAND_GAP, BAND_DX = 0.75, 0.5  # prediction bands left of the start, and apart [m]
+BAND_HALF_WIDTH = 0.09  # drawn half-width of a band [m]
 ELLIPSE_LEVEL = 0.95  # the error plane's ellipses hold this much of each law
 ELLIPSE_SCALE = float(np.sqrt(-2.0 * np.log(1.0 - ELLIPSE_LEVEL)))  # its radius, 2 dof
-WORLD_MARGIN = 0.6  # around the robot's lane [m]
-ERRORS_TRUTH_LABEL = "true law (rho +0.90)"  # the error legend's longest fixed line
-LANE_BAR_PX, LANE_LABEL_PX, LANE_GAP_PX = 20.0, 17.0, 7.0  # decision chart, per lane
+RISK_FLOOR = -3.0  # log10(q / alpha) below this (q = 0 too) is drawn at it
+LANE_BAR_PX, LANE_LABEL_PX, LANE_GAP_PX = 13.0, 15.0, 4.0  # decision chart, per lane
+CHART_AXIS_PX = 50.0  # step labels and the key under the lanes
+Q_LABEL_ROWS = 2  # the q labels over the bands, staggered in this many rows
 
 
-def _view_px(width_share: float, height_share: float) -> tuple[float, float]:
+def view_px(width_share: float, height_share: float) -> tuple[float, float]:
     """Inner size [px] of a view holding these shares of the window's content area."""
     width, height = WINDOW_PX
     return width * width_share - 4.0, (height - CHROME_PX) * height_share - TITLE_PX
@@ -39,6 +41,18 @@ def _view_px(width_share: float, height_share: float) -> tuple[float, float]:
 def fit(px: tuple[float, float], x_range, y_range) -> float:
     """Pixels per unit when the view fits these bounds (the viewer keeps the aspect)."""
     return min(px[0] / (x_range[1] - x_range[0]), px[1] / (y_range[1] - y_range[0]))
+
+
+def world_view_px() -> tuple[float, float]:
+    return view_px(WORLD_SHARE, TOP_SHARE)
+
+
+def errors_view_px() -> tuple[float, float]:
+    return view_px(ERRORS_SHARE, TOP_SHARE)
+
+
+def chart_view_px() -> tuple[float, float]:
+    return view_px(1.0 - VALUES_SHARE - RISK_SHARE, 1.0 - TOP_SHARE)
 
 
 @dataclass(frozen=True)
@@ -58,43 +72,34 @@ class TrialScene:
     lane_pitch: float  # chart units between lanes
     lane_bar: float  # chart units of a lane's bar
     band_x: tuple[float, ...]  # x of each interface's prediction band [m]
+    q_label_y: tuple[float, ...]  # y of each row of q labels over the bands [m]
 
     @classmethod
     def of(cls, replay) -> TrialScene:
         names = list(replay.runs)
-        world_x, world_y, world_ppu = _world_bounds(replay, names)
-        errors = _errors_bounds(replay, names)
-        chart = _chart_bounds(replay, names)
-        return cls(
-            world_x=world_x,
-            world_y=world_y,
-            world_ppu=world_ppu,
-            **errors,
-            **chart,
-            band_x=tuple(BAND_X0 + BAND_DX * i for i in range(len(names))),
-        )
+        start = replay.scenario.robot_start_x
+        band_x = tuple(start - BAND_GAP - BAND_DX * (len(names) - 1 - i) for i in range(len(names)))
+        world = _world_bounds(replay, band_x)
+        return cls(**world, **_errors_bounds(replay), **_chart_bounds(replay), band_x=band_x)
 
 
-def world_view_px() -> tuple[float, float]:
-    return _view_px(WORLD_SHARE, 1.0)
-
-
-def right_view_px() -> tuple[float, float]:
-    """Each of the four views of the right-hand column (two rows of two)."""
-    return _view_px(0.5 * (1.0 - WORLD_SHARE), 0.5)
-
-
-def _world_bounds(replay, names):
-    """The robot's lane across, from below the obstacle's start up as far as the view goes."""
+def _world_bounds(replay, band_x) -> dict:
+    """The robot's lane and the bands across; from below the obstacle's start up to where
+    it is once every robot has cleared the crossing (and the bands' q labels)."""
     scenario, r = replay.scenario, replay.radius
-    x_range = (scenario.robot_start_x - WORLD_MARGIN, scenario.goal_x + WORLD_MARGIN)
+    x_range = (band_x[0] - 0.55, scenario.goal_x + 0.55)
     px = world_view_px()
-    ppu = px[0] / (x_range[1] - x_range[0])
-    y_lo = min(replay.obstacle_y0, -r) - 1.2  # room for the x tick labels
-    legend_top = r + 0.6 + legend_height(len(names) + 2, ppu)
-    y_hi = max(legend_top, _obstacle_y_when_clear(replay) + 0.8, y_lo + px[1] / ppu)
+    y_lo = min(replay.obstacle_y0, -r) - 0.75  # room for the x tick labels
+    y_hi = max(replay.radius + 1.9, _obstacle_y_when_clear(replay) + 0.6)
     ppu = fit(px, x_range, (y_lo, y_hi))
-    return x_range, (y_lo, y_hi), ppu
+    label_px = 24.0  # one row of q labels
+    rows = tuple(y_hi - (12.0 + label_px * (k + 1.5)) / ppu for k in range(Q_LABEL_ROWS))
+    return {
+        "world_x": x_range,
+        "world_y": (y_lo, y_hi),
+        "world_ppu": ppu,
+        "q_label_y": rows,
+    }
 
 
 def _obstacle_y_when_clear(replay) -> float:
@@ -107,24 +112,29 @@ def _obstacle_y_when_clear(replay) -> float:
     return max(ys, default=replay.obstacle_y0)
 
 
-def _errors_bounds(replay, names) -> dict:
+def assumed_covariances(run) -> np.ndarray:
+    """(n, 2, 2) covariance each step's record says the interface composed (NaN: none)."""
+    c = np.array([s.assumed_cov for s in run.steps], dtype=float).reshape(-1, 3)
+    return np.stack([c[:, [0, 1]], c[:, [1, 2]]], axis=1)
+
+
+def _errors_bounds(replay) -> dict:
     law = replay.law
     points = [ellipse_strip(law.covariance, ELLIPSE_SCALE)]
-    for name in names:
-        interface = replay.interfaces[name]
-        taus = sorted({float(s.tau) for s in replay.runs[name].steps})
-        for tau in taus[:: max(1, len(taus) // 8)] + taus[-1:]:
-            points.append(ellipse_strip(interface.assumed_covariance(tau), ELLIPSE_SCALE))
+    for run in replay.runs.values():
+        covs = assumed_covariances(run)
+        for c in covs[:: max(1, len(covs) // 8)]:
+            if np.isfinite(c).all():
+                points.append(ellipse_strip(c, ELLIPSE_SCALE))
     longest = max(replay.runs.values(), key=lambda run: len(run.steps))
     points.append(np.array([[s.e_p, s.e_v] for s in longest.steps]))
-    extent = np.nanmax(np.abs(np.concatenate(points)), axis=0) * 1.08
+    extent = np.nanmax(np.abs(np.concatenate(points)), axis=0) * 1.05
     ex, ey = float(extent[0]), float(extent[1])
-    px = right_view_px()
+    px = errors_view_px()
     x_range, y_range = (-ex, ex), (-ey, ey)
-    for _ in range(2):  # the legend (left of the data) and tick labels (below) take pixels
+    for _ in range(2):  # tick labels left of and below the data box take pixels
         ppu = fit(px, x_range, y_range)
-        legend_w = max(text_width(s, ppu) for s in [*names, ERRORS_TRUTH_LABEL]) + 24 / ppu
-        x_range, y_range = (-ex - legend_w, ex), (-ey - 30 / ppu, ey)
+        x_range, y_range = (-ex - 46.0 / ppu, ex + 6.0 / ppu), (-ey - 50.0 / ppu, ey + 22 / ppu)
     return {
         "errors_x": x_range,
         "errors_y": y_range,
@@ -133,19 +143,19 @@ def _errors_bounds(replay, names) -> dict:
     }
 
 
-def _chart_bounds(replay, names) -> dict:
+def _chart_bounds(replay) -> dict:
+    names = list(replay.runs)
     longest = max(len(run.steps) for run in replay.runs.values())
-    px = right_view_px()
-    x_range = (-0.5, longest + 2.5)
+    px = chart_view_px()
+    x_range = (-1.5, longest + 2.5)
     ppu = px[0] / (x_range[1] - x_range[0])
     pitch = (LANE_BAR_PX + LANE_LABEL_PX + LANE_GAP_PX) / ppu
-    bar = LANE_BAR_PX / ppu
-    y_top = 0.0
-    y_bottom = -pitch * len(names) - 58.0 / ppu  # step labels and the key under the lanes
+    y_top = 4.0 / ppu
+    y_bottom = -pitch * len(names) - CHART_AXIS_PX / ppu
     return {
         "chart_x": x_range,
         "chart_y": (y_bottom, y_top),
         "chart_ppu": fit(px, x_range, (y_bottom, y_top)),
         "lane_pitch": pitch,
-        "lane_bar": bar,
+        "lane_bar": LANE_BAR_PX / ppu,
     }

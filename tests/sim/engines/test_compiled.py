@@ -2,7 +2,7 @@
 
 Every outcome of every trial is compared between `run_batch(engine="compiled")` and
 `run_batch(engine="numpy")` (the general path, `run_trials` on `ArrayPhysics`) over many
-parameter points, the edges included; the controller's `GoTable` is compared with `plan`
+parameter points, the edges included; the rule's `GoTable` is compared with `plan`
 decision by decision, at its bounds and beyond.
 """
 
@@ -18,12 +18,13 @@ import numba
 import numpy as np
 import pytest
 
-import planners.crossing as crossing
 import sim.engines.compiled as compiled
+import sim.engines.gotable as gotable
 from estimators import GaussianErrorLaw
 from planners import CrossingController
-from sim.engines import run_batch, step_rule
+from sim.engines import EngineModel, run_batch, step_rule
 from sim.engines.compiled import CompiledConditions, robot_positions
+from sim.engines.gotable import go_table
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import FIELDS
 from sim.model.scenario import PAPER_SCENARIO
@@ -43,9 +44,9 @@ MODEL = dict(sigma_p=0.30, sigma_v=0.20, radius=0.50, n_cal=1000)
 
 def assert_equal_outcomes(conditions, trials, *, seed=20260719, **kwargs):
     """Both paths of the batch engine give the same outcome for every trial."""
-    model = {**MODEL, "scenario": PAPER_SCENARIO, **kwargs}
-    general = run_batch(conditions, trials, seed=seed, engine="numpy", **model)
-    fast = run_batch(conditions, trials, seed=seed, engine="compiled", **model)
+    model = EngineModel(**{**MODEL, "seed": seed, "scenario": PAPER_SCENARIO, **kwargs})
+    general = run_batch(conditions, trials, model=model, engine="numpy")
+    fast = run_batch(conditions, trials, model=model, engine="compiled")
     for condition, a, b in zip(conditions, general, fast, strict=True):
         for field in FIELDS:
             x, y = getattr(a, field), getattr(b, field)
@@ -57,9 +58,9 @@ def assert_equal_outcomes(conditions, trials, *, seed=20260719, **kwargs):
 
 def runs_compiled(conditions, **kwargs) -> bool:
     """Whether every condition takes the compiled path."""
-    model = dict(seed=1, **{**MODEL, "scenario": PAPER_SCENARIO, **kwargs})
-    rules = [step_rule(c, **model) for c in conditions]
-    return not CompiledConditions(rules, model["scenario"]).general
+    model = EngineModel(**{**MODEL, "seed": 1, "scenario": PAPER_SCENARIO, **kwargs})
+    rules = [step_rule(c, model) for c in conditions]
+    return not CompiledConditions(rules, model.scenario).general
 
 
 # ----------------------------------------------------------------------------- outcomes
@@ -129,11 +130,11 @@ def test_scenario_variants():
 def test_ranges_and_chunks_do_not_matter():
     """Sub-ranges across block boundaries and odd chunk sizes, trial for trial."""
     conditions = [Condition(0.9, "independence", 0.05), Condition(-0.9, "conformal", 0.1)]
-    full = run_batch(conditions, 4000, seed=31, engine="compiled", scenario=PAPER_SCENARIO,
-                     **MODEL)  # fmt: skip
+    model = EngineModel(seed=31, scenario=PAPER_SCENARIO, **MODEL)
+    full = run_batch(conditions, 4000, model=model, engine="compiled")
     for first, chunk in ((0, 333), (1000, 1024), (1500, 700), (3001, 4096)):
-        part = run_batch(conditions, 999, first_trial=first, chunk_trials=chunk, seed=31,
-                         engine="compiled", scenario=PAPER_SCENARIO, **MODEL)  # fmt: skip
+        part = run_batch(conditions, 999, first_trial=first, chunk_trials=chunk, model=model,
+                         engine="compiled")  # fmt: skip
         for a, b in zip(full, part, strict=True):
             assert a.take(slice(first, first + 999)).equals(b), (first, chunk)
 
@@ -141,18 +142,17 @@ def test_ranges_and_chunks_do_not_matter():
 @pytest.mark.parametrize("threads", ["1", "3"])
 def test_thread_count_does_not_matter(monkeypatch, threads):
     conditions = [Condition(0.6, name, 0.05) for name in ("oracle", "conformal")]
-    reference = run_batch(conditions, 3000, seed=4, engine="numpy", scenario=PAPER_SCENARIO,
-                          **MODEL)  # fmt: skip
+    model = EngineModel(seed=4, scenario=PAPER_SCENARIO, **MODEL)
+    reference = run_batch(conditions, 3000, model=model, engine="numpy")
     monkeypatch.setenv("COMPOSIM_THREADS", threads)
-    fast = run_batch(conditions, 3000, seed=4, engine="compiled", scenario=PAPER_SCENARIO,
-                     **MODEL)  # fmt: skip
+    fast = run_batch(conditions, 3000, model=model, engine="compiled")
     assert all(a.equals(b) for a, b in zip(reference, fast, strict=True))
 
 
 def test_undecided_steps_run_again_in_numpy(monkeypatch):
     """With a band as wide as alpha, many steps are left undecided by the table: those
     trials run through the NumPy path, and every outcome still agrees."""
-    monkeypatch.setattr(crossing, "RISK_ROUNDING", 0.02)
+    monkeypatch.setattr(gotable, "RISK_ROUNDING", 0.02)
     calls = []
     original = compiled.run_subset
 
@@ -177,7 +177,8 @@ def test_other_laws_take_the_numpy_path():
 
 def test_small_batches_skip_compiling():
     """The default engine compiles only when it pays (the outcomes never depend on it)."""
-    rules = [step_rule(Condition(0.9, "oracle", 0.05), seed=1, scenario=PAPER_SCENARIO, **MODEL)]
+    model = EngineModel(seed=1, scenario=PAPER_SCENARIO, **MODEL)
+    rules = [step_rule(Condition(0.9, "oracle", 0.05), model)]
     assert CompiledConditions(rules, PAPER_SCENARIO, compiled=False).general == [0]
     assert CompiledConditions(rules, PAPER_SCENARIO).fast == [0]
 
@@ -200,7 +201,7 @@ def test_table_decides_as_plan_does(law, name, alpha, radius):
     interface = deploy_interface(name, law, 7, 200)
     ctl = CrossingController(alpha=alpha, radius=radius, speed=1.0, commit_x=0.3)
     x = robot_positions(PAPER_SCENARIO)
-    table = ctl.go_table(interface, x)
+    table = go_table(ctl, interface, x)
     assert table is not None
     rng = np.random.default_rng(0)
     rows, means = [], []
@@ -223,7 +224,7 @@ def test_table_decides_as_plan_does(law, name, alpha, radius):
     *_, plan_go = ctl.plan(interface, x[rows], means, np.zeros_like(means))
     assert np.array_equal(go[decided], plan_go[decided])
     undecided = ~decided & ~table.commit[rows]
-    if table.kind == crossing.GAUSSIAN:
+    if table.kind == gotable.GAUSSIAN:
         # the table leaves only the closed band [stop_below, go_above] to plan ...
         a = np.abs(means[undecided])
         assert np.all(
@@ -242,7 +243,7 @@ def test_point_mass_rows_are_in_the_table():
     """At |rho| = 1 the oracle's law is a point mass where the composed error cancels."""
     interface = deploy_interface("oracle", GaussianErrorLaw(0.28, 0.2, -1.0), 7, 200)
     x = robot_positions(PAPER_SCENARIO)
-    table = CrossingController().go_table(interface, x)
+    table = go_table(CrossingController(), interface, x)
     point = interface.composed_variance(table.tau) == 0.0
     assert point.sum() == 1
     assert table.stop_below[point] == table.go_above[point] == 0.5
@@ -252,7 +253,7 @@ def test_non_finite_means_are_left_to_plan():
     interface = deploy_interface("conformal", GaussianErrorLaw(0.3, 0.2, 0.5), 7, 200)
     for name in ("oracle", "conformal"):
         interface = deploy_interface(name, GaussianErrorLaw(0.3, 0.2, 0.5), 7, 200)
-        table = CrossingController().go_table(interface, robot_positions(PAPER_SCENARIO))
+        table = go_table(CrossingController(), interface, robot_positions(PAPER_SCENARIO))
         _, decided = table.decide(np.zeros(3, dtype=int), np.array([np.nan, np.inf, -np.inf]))
         assert not decided.any()
 

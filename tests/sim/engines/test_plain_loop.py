@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sim.engines import run_batch
+from sim.engines import EngineModel, run_batch
 from sim.model.deployment import Condition
 from sim.model.outcomes import TrialOutcomes
 from sim.model.randomness import TrialDraws, calibration_normals
@@ -198,8 +198,11 @@ def play_all(name: str, p: Point, y0, v, normals_of, cal) -> TrialOutcomes:
 
 def engine(p: Point, trials: int, seed: int) -> list[TrialOutcomes]:
     conditions = [Condition(p.rho, name, p.alpha) for name in p.interfaces]
-    model = dict(sigma_p=p.sigma_p, sigma_v=p.sigma_v, radius=p.radius, n_cal=p.n_cal)
-    return run_batch(conditions, trials, seed=seed, scenario=p.world, **model)
+    model = EngineModel(
+        seed=seed, sigma_p=p.sigma_p, sigma_v=p.sigma_v, radius=p.radius, n_cal=p.n_cal,
+        scenario=p.world,
+    )  # fmt: skip
+    return run_batch(conditions, trials, model=model)
 
 
 @pytest.mark.parametrize("point", list(POINTS))

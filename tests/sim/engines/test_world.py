@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.engines import run_batch, run_world_batch
+from sim.engines import EngineModel, run_batch, run_world_batch
 from sim.engines.world import CrossingWorld
 from sim.experiments.trial import TrialConfig, replay_trial
 from sim.model.collision import may_overlap_in_step, swept_overlap
@@ -214,7 +214,7 @@ def test_world_contacts_come_from_pymunk(monkeypatch):
     world sees no contact at all, discrete or swept, where the batch engine sees many: the
     world's contact flags are pymunk's, not a copy of the batch engine's arithmetic."""
     conditions = [Condition(0.9, "independence", 0.5), Condition(-0.9, "oracle", 0.5)]
-    kw = dict(seed=4242, scenario=FAST, **MODEL)
+    kw = dict(model=EngineModel(seed=4242, scenario=FAST, **MODEL))
     batch = run_batch(conditions, 200, **kw)
     assert sum(o.collided.sum() for o in batch) >= 10
     assert sum((o.swept_collided & ~o.collided).sum() for o in batch) >= 10
@@ -240,9 +240,8 @@ def _picked_replays():
         (-0.9, 0.05, PAPER_SCENARIO, "collided"),
         (0.9, 0.2, FAST, "swept-only"),
     ):
-        o = run_batch(
-            [Condition(rho, "oracle", alpha)], 3000, seed=20260719, scenario=scenario, **MODEL
-        )[0]
+        model = EngineModel(seed=20260719, scenario=scenario, **MODEL)
+        o = run_batch([Condition(rho, "oracle", alpha)], 3000, model=model)[0]
         flags = o.collided if wanted == "collided" else o.swept_collided & ~o.collided
         k = int(np.flatnonzero(flags)[0])
         config = TrialConfig(index=k, rho=rho, interfaces=names, alpha=alpha)
@@ -318,9 +317,8 @@ def test_outcome_follows_from_the_positions_and_equals_the_batch_engine(replays)
         c = replay.config
         names = list(replay.runs)
         conditions = [Condition(c.rho, n, c.alpha) for n in names]
-        batch = run_batch(
-            conditions, 1, seed=c.seed, scenario=scenario, first_trial=c.index, **MODEL
-        )
+        model = EngineModel(seed=c.seed, scenario=scenario, **MODEL)
+        batch = run_batch(conditions, 1, model=model, first_trial=c.index)
         for name, b in zip(names, batch, strict=True):
             o, steps = replay.runs[name].outcome, replay.runs[name].steps
             assert o.equals(b), (c.index, name)

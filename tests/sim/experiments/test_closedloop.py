@@ -13,7 +13,7 @@ import pytest
 
 from estimators import GaussianErrorLaw, GaussianPrediction, available_interfaces
 from planners import CrossingController, conflict_risk, time_to_crossing
-from sim.engines import run_batch, run_world_batch, step_rule
+from sim.engines import EngineModel, run_batch, run_world_batch, step_rule
 from sim.engines.world import run_world_trials
 from sim.model.deployment import Condition, deploy_interface
 from sim.model.outcomes import FIELDS, NO_COLLISION, TrialOutcomes, aggregate
@@ -25,14 +25,16 @@ N_SE = 4.0  # statistical checks are 4-standard-error tests
 MODEL = dict(sigma_p=0.30, sigma_v=0.20, radius=0.50, n_cal=1000)
 
 
+def model(seed=20260719, scenario=PAPER_SCENARIO, **kwargs) -> EngineModel:
+    return EngineModel(seed=seed, scenario=scenario, **{**MODEL, **kwargs})
+
+
 def batch(conditions, trials, *, seed=20260719, scenario=PAPER_SCENARIO, **kwargs):
-    return run_batch(conditions, trials, seed=seed, scenario=scenario, **MODEL, **kwargs)
+    return run_batch(conditions, trials, model=model(seed, scenario), **kwargs)
 
 
 def world(conditions, trials, *, seed=20260719, scenario=PAPER_SCENARIO, first_trial=0):
-    return run_world_batch(
-        conditions, trials, seed=seed, scenario=scenario, first_trial=first_trial, **MODEL
-    )
+    return run_world_batch(conditions, trials, model=model(seed, scenario), first_trial=first_trial)
 
 
 def assert_same(a: TrialOutcomes, b: TrialOutcomes, what=""):
@@ -95,7 +97,7 @@ def test_pymunk_world_agrees_with_batch_engine_on_every_trial():
                 ),
             }
             picked = np.sort(np.concatenate(list(picks.values())))
-            rule = step_rule(condition, seed=seed, scenario=scenario, **MODEL)
+            rule = step_rule(condition, model(seed, scenario))
             replayed = run_world_trials(draws, rule, scenario, picked.tolist())
             assert_same(o.take(picked), replayed, f"seed {seed}, {condition}, trials {picked}")
             side = "rho < 0" if condition.rho < 0 else "rho > 0"
@@ -206,12 +208,12 @@ def test_seed_changes_the_worlds():
 def test_robot_that_never_stops_takes_exactly_30_steps(rho):
     """With a 1 um conflict radius the risk is always < alpha: 6 m at 1 m/s is 30 steps, 6 s."""
     conditions = [Condition(rho, name, 0.05) for name in ALL]
-    tiny = dict(MODEL, radius=1e-6)
-    for o in run_batch(conditions, 3000, seed=3, scenario=PAPER_SCENARIO, **tiny):
+    tiny = model(seed=3, radius=1e-6)
+    for o in run_batch(conditions, 3000, model=tiny):
         assert np.all(o.steps == 30) and np.all(o.stop_steps == 0)
         assert np.all(o.completion_time_s(PAPER_SCENARIO.dt) == 6.0)
         assert not o.timed_out.any()
-    one = run_world_batch(conditions[:1], 20, seed=3, scenario=PAPER_SCENARIO, **tiny)[0]
+    one = run_world_batch(conditions[:1], 20, model=tiny)[0]
     assert np.all(one.steps == 30) and np.all(one.completion_time_s(0.2) == 6.0)
 
 

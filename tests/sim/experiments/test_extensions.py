@@ -12,7 +12,7 @@ from scipy.stats import binomtest
 from estimators import Evidence, MarginalReport, make_interface
 from estimators.copulas import parse_copula, parse_marginal, reachable_rho
 from estimators.laws import TemporalDependence, make_error_law
-from sim.engines import run_batch
+from sim.engines import EngineModel, run_batch
 from sim.experiments.extensions import ExtensionsConfig, budget_guarantee, conformal_band
 from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.model.deployment import Condition
@@ -167,9 +167,9 @@ def test_temporal_phi_zero_is_the_paper_protocol_bit_for_bit():
     """temporal_phi = 0 gives the same outcomes as no temporal model at all."""
     kw = dict(seed=5, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=1000, scenario=PAPER_SCENARIO)
     conditions = [Condition(0.9, "independence", 0.05)]
-    (a,) = run_batch(conditions, 3000, **kw)
-    (b,) = run_batch(conditions, 3000, temporal_phi=0.0, **kw)
-    (c,) = run_batch(conditions, 3000, temporal_phi=0.5, **kw)
+    (a,) = run_batch(conditions, 3000, model=EngineModel(**kw))
+    (b,) = run_batch(conditions, 3000, model=EngineModel(temporal_phi=0.0, **kw))
+    (c,) = run_batch(conditions, 3000, model=EngineModel(temporal_phi=0.5, **kw))
     assert a.equals(b)
     assert not a.equals(c)
 
@@ -182,8 +182,8 @@ def test_temporal_engines_agree():
     kw = dict(seed=9, sigma_p=0.3, sigma_v=0.2, radius=0.5, n_cal=200, scenario=PAPER_SCENARIO)
     extra = dict(temporal_phi=0.6, marginals="laplace", dependence="frank")
     conditions = [Condition(0.6, "conformal", 0.05), Condition(0.6, "independence", 0.1)]
-    batch = run_batch(conditions, 150, **kw, **extra)
-    world = run_world_batch(conditions, 150, **kw, **extra)
+    batch = run_batch(conditions, 150, model=EngineModel(**kw, **extra))
+    world = run_world_batch(conditions, 150, model=EngineModel(**kw, **extra))
     assert all(a.equals(b) for a, b in zip(batch, world, strict=True))
 
 

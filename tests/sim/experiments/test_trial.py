@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from sim.engines import run_batch
+from sim.engines import EngineModel, run_batch
 from sim.experiments.trial import TrialConfig, replay_trial
 from sim.model.deployment import Condition
 from sim.model.randomness import TrialDraws
@@ -88,7 +88,7 @@ def test_replay_equals_batch_for_every_interface(rho):
     """replay_trial(K) in the pymunk world equals trial K of run_batch, for every interface."""
     names = ["independence", "empirical", "oracle", "robust", "budget:0.5"]
     conditions = [Condition(rho, n, 0.05) for n in names]
-    full = run_batch(conditions, 2100, seed=99, scenario=PAPER_SCENARIO, **MODEL)
+    full = run_batch(conditions, 2100, model=EngineModel(seed=99, scenario=PAPER_SCENARIO, **MODEL))
     picks = {0, 1023, 1024, 2099}
     for o in full:  # add collided trials where there are some
         picks.update(np.flatnonzero(o.collided)[:2].tolist())
@@ -136,7 +136,8 @@ def test_replay_equals_batch_on_swept_only_collisions():
     """Trials whose path clipped the box within a step but never ended a step inside it
     (swept, not discrete collisions) replay exactly too."""
     conditions = [Condition(rho, "independence", 0.10) for rho in (0.9, 0.0)]
-    full = run_batch(conditions, 30_000, seed=20260719, scenario=PAPER_SCENARIO, **MODEL)
+    model = EngineModel(seed=20260719, scenario=PAPER_SCENARIO, **MODEL)
+    full = run_batch(conditions, 30_000, model=model)
     checked = 0
     for c, o in zip(conditions, full, strict=True):
         for k in np.flatnonzero(o.swept_collided & ~o.collided)[:3].tolist():

@@ -1,0 +1,155 @@
+"""The pymunk world of a scene: the robot and one kinematic body per obstacle, one trial.
+
+Bodies live in world coordinates. The robot drives along its route; obstacle i starts at
+its crossing point plus its start offset along its lane and drives along the lane. Every
+box is aligned with the route (the bodies are turned by the route's angle), with half-width
+w, so two boxes touch exactly when the relative position lies in the route-aligned square
+of half-width w_robot + w_i (SPEC section 10). Discrete contact comes from pymunk's
+collision callbacks, one collision type per obstacle; swept contact from pymunk's shape
+query of the robot's box against the hull of obstacle i's box at the step's two ends, in
+the robot's frame (`sim.engines.world` for the crossing, which this generalises).
+
+The step rule that decides each move is `sim.engines.scene_step`, as for the batch engine.
+The positions it is given are read back from the bodies: u = p . d for the robot, the lane
+offset (p - crossing point) . lane direction for an obstacle, exact for the axis-aligned
+lanes and routes, within rounding otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymunk
+
+from sim.engines.scene_step import SceneRule, run_scene_trials
+from sim.model.scene import (
+    Scene,
+    crossing_point,
+    in_route_frame,
+    lane_direction,
+    lane_offset,
+    route_coordinate,
+)
+from sim.model.scene_draws import OneSceneTrial, SceneDraws
+from sim.model.scene_outcomes import SceneOutcomes
+
+ROBOT = 1  # pymunk collision type of the robot; obstacle i has ROBOT + 1 + i
+
+
+class SceneWorld:
+    """A pymunk space with the robot and the obstacles of one scene trial."""
+
+    def __init__(self, scene: Scene, start_offset, speed) -> None:
+        self.scene = scene
+        robot = scene.robot
+        self.d = robot.direction
+        angle = math.atan2(self.d[1], self.d[0])
+        self.space = pymunk.Space()
+        self.space.threads = 1  # determinism
+        self.space.gravity = (0.0, 0.0)
+        self.space.damping = 1.0
+        self.robot = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        self.robot.position = robot.start
+        self.robot.angle = angle
+        robot_box = pymunk.Poly.create_box(self.robot, (2 * robot.w, 2 * robot.w))
+        robot_box.collision_type = ROBOT
+        self.space.add(self.robot, robot_box)
+        self.points, self.lanes, self.bodies, self._boxes = [], [], [], []
+        self._touching = [False] * scene.n_obstacles
+        for i, o in enumerate(scene.obstacles):
+            point, lane = crossing_point(scene, i), lane_direction(scene, i)
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            l0, v = float(start_offset[i]), float(speed[i])
+            body.position = (point[0] + l0 * lane[0], point[1] + l0 * lane[1])
+            body.velocity = (v * lane[0], v * lane[1])
+            body.angle = angle
+            box = pymunk.Poly.create_box(body, (2 * o.w, 2 * o.w))
+            box.collision_type = ROBOT + 1 + i
+            self.space.add(body, box)
+            self.space.on_collision(
+                ROBOT, ROBOT + 1 + i, begin=self._flag(i, True), separate=self._flag(i, False)
+            )
+            self.points.append(point)
+            self.lanes.append(lane)
+            self.bodies.append(body)
+            self._boxes.append(pymunk.Poly.create_box(None, (2 * o.w, 2 * o.w)).get_vertices())
+        # A separate space: the robot's box at the origin of its own (route) frame.
+        self.frame = pymunk.Space()
+        half = robot.w
+        corners = [(-half, -half), (half, -half), (half, half), (-half, half)]
+        self.frame.add(pymunk.Poly(self.frame.static_body, corners))
+        self._swept_body = pymunk.Body(body_type=pymunk.Body.STATIC)
+
+    def _flag(self, i: int, value: bool):
+        def callback(arbiter, space, data) -> None:
+            self._touching[i] = value
+
+        return callback
+
+    def route_coordinate(self) -> float:
+        p = self.robot.position
+        return route_coordinate(p.x, p.y, self.d)
+
+    def offset(self, i: int) -> float:
+        p = self.bodies[i].position
+        return lane_offset(p.x, p.y, self.points[i], self.lanes[i])
+
+    def relative_position(self, i: int) -> tuple[float, float]:
+        """Obstacle i's centre in the robot's frame, x along the route [m]."""
+        p, r = self.bodies[i].position, self.robot.position
+        return in_route_frame(p.x - r.x, p.y - r.y, self.d)
+
+    def swept_contact(self, i: int, start, end) -> bool:
+        """Whether obstacle i's box meets the robot's while the relative position moves
+        linearly from `start` to `end` (route frame)."""
+        vertices = [(p[0] + v.x, p[1] + v.y) for p in (start, end) for v in self._boxes[i]]
+        return bool(self.frame.shape_query(pymunk.Poly(self._swept_body, vertices)))
+
+    def step(self, go: bool) -> None:
+        s = self.scene.robot.speed if go else 0.0
+        self.robot.velocity = (s * self.d[0], s * self.d[1])
+        self.space.step(self.scene.robot.dt)
+
+    @property
+    def touching(self) -> list[bool]:
+        return list(self._touching)
+
+
+class SceneWorldPhysics:
+    """The `ScenePhysics` of one trial in a `SceneWorld`."""
+
+    def __init__(self, scene: Scene, start_offset, speed) -> None:
+        self.world = SceneWorld(scene, start_offset, speed)
+        self.n = scene.n_obstacles
+
+    def positions(self):
+        w = self.world
+        return np.array([w.route_coordinate()]), np.array([[w.offset(i) for i in range(self.n)]])
+
+    def move(self, go):
+        w = self.world
+        start = [w.relative_position(i) for i in range(self.n)]
+        w.step(bool(go[0]))
+        touching = w.touching
+        swept = [
+            touching[i] or w.swept_contact(i, start[i], w.relative_position(i))
+            for i in range(self.n)
+        ]
+        return *self.positions(), np.array([touching]), np.array([swept])
+
+    def keep(self, running) -> None:
+        pass  # one trial: when it ends, the loop ends
+
+
+def run_scene_world_trial(draws, rule: SceneRule, scene: Scene, on_step=None) -> SceneOutcomes:
+    """Run the one trial of `draws` (a set of one trial) in the pymunk world."""
+    physics = SceneWorldPhysics(scene, draws.start_offset[0], draws.speed[0])
+    return run_scene_trials(draws, rule, physics, scene, on_step)
+
+
+def run_scene_world_chunk(draws: SceneDraws, rule: SceneRule, scene: Scene) -> SceneOutcomes:
+    """Every trial of `draws`, one at a time in the pymunk world (the reference engine)."""
+    return SceneOutcomes.concatenate(
+        [run_scene_world_trial(OneSceneTrial(draws, j), rule, scene) for j in range(draws.n_trials)]
+    )
