@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from dataclasses import asdict
 
 from sim import options as opt
-from sim.cli.columns import CALIBRATION_COLUMNS, CLOSEDLOOP_COLUMNS, openloop_columns
+from sim.cli.columns import (
+    CALIBRATION_COLUMNS,
+    CLOSEDLOOP_COLUMNS,
+    OBSTACLE_COLUMNS,
+    openloop_columns,
+)
 from sim.cli.common import (
     check_format,
     config_of,
@@ -20,17 +26,20 @@ from sim.cli.common import (
 )
 from sim.errors import UsageError
 from sim.experiments import calibration, closedloop, openloop
+from sim.io.formats import to_csv, to_table
 
 
 def cmd_openloop(args) -> int:
     check_format(args)
     config = config_of(args, openloop.OPTIONS, openloop.config_from)
+    if getattr(args, "rrd", None) is not None and isinstance(config, openloop.SceneOpenLoopConfig):
+        raise UsageError("--rrd: the open-loop recording plots one lane; not with --scene")
     rrd = rrd_path(args)
-    run = open_run(args, "openloop", asdict(config))
+    run = open_run(args, "openloop", config.as_dict())
     t0 = time.perf_counter()
     rows = openloop.run_openloop(config)
     log(f"openloop: {len(rows)} rows in {time.perf_counter() - t0:.2f} s")
-    document = {"config": asdict(config), "rows": rows}
+    document = {"config": config.as_dict(), "rows": rows}
     emit(args, document, openloop_columns(config))
     if rrd is not None:
         from viz.recordings.batch import record_openloop
@@ -73,12 +82,16 @@ def cmd_closedloop(args) -> int:
     log(f"closedloop: {n_runs} trial-conditions in {elapsed:.2f} s ({config.engine} engine)")
     document = closedloop.closedloop_document(config, result)
     emit(args, document, CLOSEDLOOP_COLUMNS)
+    if "obstacles" in document and args.format == "table":
+        sys.stdout.write("\n" + to_table(document["obstacles"], OBSTACLE_COLUMNS))
     if rrd is not None:
         from viz.recordings.batch import record_closedloop
 
         record_closedloop(rrd, config, document["rows"])
     if run is not None:
         run.write_parquet("trials.parquet", closedloop.trials_table(config, result))
+        if "obstacles" in document:
+            run.write_text("obstacles.csv", to_csv(document["obstacles"], lists="columns"))
         run.timing("closedloop", elapsed)
         extra = ""
         if n_record:
@@ -101,32 +114,63 @@ def failure_file_name(rho: float, alpha: float, index: int, trials: int) -> str:
 
 
 def record_collisions(run, config, result, n: int) -> list[tuple[int, str]]:
-    """Replay and record the first `n` collided trials of each (rho, alpha).
+    """Replay and record the first `n` collided trials of the batch, `n` in all.
 
-    A trial is listed when any interface collided in it; it is replayed in the pymunk world
-    under every interface of the config (one recording holding them all) and written under
-    the run directory's recordings/.
+    A trial is listed when any interface collided in it; the batch's collided trials are
+    taken in its order (rho, then alpha, as given; trial index within each), so that at
+    most `n` files are written whatever the grid. Each is replayed in the
+    pymunk world under every interface of the config (one recording holding them all) and
+    written under the run directory's recordings/.
 
     Returns:
         (trial index, path relative to the run directory) of every recording written.
     """
-    from sim.experiments.trial import TrialConfig, replay_trial
-    from viz.recordings.trial import record_trial
-
+    replay_of, record = _trial_recorder(config)
     listed = []
-    for (rho, alpha), indices in closedloop.collided_indices(config, result).items():
-        for index in indices[:n]:
-            trial = TrialConfig.of_closedloop(config, rho=rho, alpha=alpha, index=int(index))
-            replay = replay_trial(trial)
-            if not any(bool(r.outcome.collided[0]) for r in replay.runs.values()):
-                warnings.warn(
-                    f"trial {index} (rho {rho:+g}, alpha {alpha:g}) collided in the batch "
-                    "but not in its pymunk replay",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-            name = failure_file_name(rho, alpha, int(index), config.trials)
-            record_trial(run.file(name), replay)
-            run.add(name)
-            listed.append((int(index), name))
+    collided = [
+        (rho, alpha, int(index))
+        for (rho, alpha), indices in closedloop.collided_indices(config, result).items()
+        for index in indices
+    ]
+    for rho, alpha, index in collided[:n]:
+        replay = replay_of(rho, alpha, index)
+        if not any(bool(r.outcome.collided[0]) for r in replay.runs.values()):
+            warnings.warn(
+                f"trial {index} (rho {rho:+g}, alpha {alpha:g}) collided in the batch "
+                "but not in its pymunk replay",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        name = failure_file_name(rho, alpha, index, config.trials)
+        record(run.file(name), replay)
+        run.add(name)
+        listed.append((index, name))
     return listed
+
+
+def _trial_recorder(config):
+    """(replay of trial (rho, alpha, index) of the batch, its recorder): a crossing's, or
+    with --scene the scene's (under the batch's combination)."""
+    from sim.experiments.trial import TrialConfig
+
+    if not config.scene:
+        from sim.experiments.trial import replay_trial
+        from viz.recordings.trial import record_trial
+
+        def replay(rho, alpha, index):
+            trial = TrialConfig.of_closedloop(config, rho=rho, alpha=alpha, index=index)
+            return replay_trial(trial)
+
+        return replay, record_trial
+    from dataclasses import replace
+
+    from sim.experiments.scene_trial import SceneTrialConfig, replay_scene_trial
+    from viz.recordings.scene_trial import record_scene_trial
+
+    def replay_scene(rho, alpha, index):
+        base = TrialConfig.of_closedloop(config, rho=rho, alpha=alpha, index=index)
+        fields = {k: getattr(base, k) for k in TrialConfig.__dataclass_fields__}
+        trial = replace(SceneTrialConfig(**fields), scene=config.scene, combine=config.combine)
+        return replay_scene_trial(trial)
+
+    return replay_scene, record_scene_trial

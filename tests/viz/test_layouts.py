@@ -21,10 +21,12 @@ from sim.experiments.openloop import OpenLoopConfig, run_openloop
 from sim.experiments.trial import TrialConfig, replay_trial
 from viz.recordings import marks, palette
 from viz.recordings.batch import record_closedloop, record_openloop
+from viz.recordings.batch_common import X_RANGE, row_entity, shown
 from viz.recordings.readback import BlueprintLayout, RecordingData, rule_matches
 from viz.recordings.rerun_io import entity_name
 from viz.recordings.trial import record_trial, replay_outcomes
-from viz.recordings.trial_scene import INTERVAL_LEVEL, RISK_ZOOM, TrialScene
+from viz.recordings.trial_scene import RISK_FLOOR, TrialScene
+from viz.recordings.world_marks import q_text
 
 RERUN = Path(sys.executable).parent / "rerun"
 INDEX = 40  # at rho = +0.9 independence collides in this trial and the oracle does not
@@ -125,13 +127,30 @@ def test_an_all_zero_statistic_gets_no_figure_but_keeps_its_series(batches):
 def test_trial_layout_is_few_large_views(trial):
     replay, path = trial
     views = {v["name"]: v for v in BlueprintLayout(path).views.values()}
-    world = next(v for n, v in views.items() if n.startswith("world"))
+    world = next(v for n, v in views.items() if n.startswith("trial 40"))
     assert "independence collides at step" in world["name"]
+    assert "stop steps 21 (independence) to 29" in world["name"]  # what differs
     assert sum(1 for v in views.values() if v["class"] == "2D") == 3  # world, errors, chart
-    zoom = next(v for n, v in views.items() if n.startswith("risk q, zoomed"))
-    lo, hi = zoom["properties"]["ScalarAxis"]["ScalarAxis:range"][0]
-    assert (lo, hi) == (0.0, RISK_ZOOM * replay.alpha)  # alpha at a quarter of the height
+    risk = next(v for n, v in views.items() if n.startswith("log10(q / alpha)"))
+    lo, hi = risk["properties"]["ScalarAxis"]["ScalarAxis:range"][0]
+    assert lo < RISK_FLOOR < 0.0 < np.log10(1.0 / replay.alpha) < hi
+    assert risk["properties"]["PlotLegend"]["PlotLegend:visible"] == [False]  # no legend
     assert any(v["class"] == "TextDocument" and v["origin"] == "/key" for v in views.values())
+    assert any(v["class"] == "TextDocument" and v["origin"] == "/values" for v in views.values())
+
+
+def test_the_title_names_timeouts_and_collisions(tmp_path):
+    names = ("independence", "empirical", "oracle", "robust", "conformal", "budget:0.5")
+    config = TrialConfig(index=744, rho=-0.9, alpha=0.001, max_steps=45, interfaces=names)
+    replay = replay_trial(config)
+    path = tmp_path / "t.rrd"
+    record_trial(path, replay)
+    world = next(
+        v["name"] for v in BlueprintLayout(path).views.values() if v["name"].startswith("trial")
+    )
+    assert "empirical, oracle collide at step 25" in world
+    assert "5 interfaces time out" in world
+    assert "stop steps 3 (conformal) to 38 (robust)" in world
 
 
 # ----------------------------------------------------------------------------- hover values
@@ -152,35 +171,20 @@ def test_trial_hover_values_match_the_step_records(trial):
         t, x = _values(rec, robot, "x_m")
         assert t.tolist() == [*k, len(k)]
         np.testing.assert_array_equal(x, [s.robot_x for s in steps] + [steps[-1].robot_x_after])
-        for component, field in (
-            ("risk", "risk"),
-            ("tau_s", "tau"),
-            ("pred_mean_m", "pred_mean"),
-            ("pred_std_m", "pred_std"),
-        ):
-            t, values = _values(rec, robot, component)
-            assert t.tolist() == k
-            np.testing.assert_array_equal(values, [getattr(s, field) for s in steps])
         _, decision = _values(rec, robot, "decision")
-        assert [d.startswith("go") for d in decision[:-1]] == [s.go for s in steps]
+        assert [d != "stop" for d in decision[:-1]] == [s.go for s in steps]
+        assert [d == "committed" for d in decision[:-1]] == [s.committed for s in steps]
         assert decision[-1] == ("timed out" if run.outcome.timed_out[0] else "arrived")
 
         prediction = f"/world/{e}/prediction"
-        law = replay.interfaces[name].predict(
-            run.column("y_hat"), run.column("v_hat"), run.column("tau")
-        )
-        lo, hi = law.central_interval(INTERVAL_LEVEL)
-        for component, expected in (
-            ("mean_m", run.column("pred_mean")),
-            ("std_m", run.column("pred_std")),
-            ("interval_lo_m", lo),
-            ("interval_hi_m", hi),
-            ("risk", run.column("risk")),
-            ("tau_s", run.column("tau")),
-        ):
-            t, values = _values(rec, prediction, component)
-            assert t.tolist() == k
-            np.testing.assert_array_equal(values, np.asarray(expected, dtype=float))
+        t, centres = rec.points(prediction, "Boxes2D:centers")
+        _, half = rec.points(prediction, "Boxes2D:half_sizes")
+        assert t.tolist() == k
+        lo, hi = run.column("decision_lo"), run.column("decision_hi")
+        np.testing.assert_allclose(centres[:, 1] - half[:, 1], lo, **F32)
+        np.testing.assert_allclose(centres[:, 1] + half[:, 1], hi, **F32)
+        _, q = rec.column(f"{prediction}/q", "Points2D:labels")
+        assert [str(v[0]) for v in q] == [q_text(s.risk) for s in steps]
         # a finished run's prediction is cleared (the obstacle moves on)
         cleared, _ = rec.column(prediction, "Clear:is_recursive")
         assert cleared.tolist() == [len(k)]
@@ -209,6 +213,43 @@ def test_the_collision_step_is_marked_in_every_view(trial):
     assert rec.column("/world/independence/collision", "LineStrips2D:strips")[0].tolist() == [first]
     assert "/decisions/collisions" in rec.entities
     assert "/risk/oracle/collision" not in rec.entities
+    # the contact shows where the boxes overlap: both boxes after the move, then it goes
+    s = replay.runs["independence"].steps[first]
+    half = 0.5 * replay.scenario.collision_half_width
+    _, strips = rec.column("/world/independence/collision", "LineStrips2D:strips")
+    ghosts = strips[0][:-2]  # the two boxes' dashes; then the cross's two strokes
+    points = np.concatenate([np.asarray(strip).reshape(-1, 2) for strip in ghosts])
+    assert points[:, 0].max() == pytest.approx(s.robot_x_after + half, abs=1e-5)
+    assert points[:, 1].min() == pytest.approx(s.obstacle_y_after - half, abs=1e-5)
+    assert abs(s.robot_x_after) <= 2 * half and abs(s.obstacle_y_after) <= 2 * half
+    cleared, _ = rec.column("/world/independence/collision", "Clear:is_recursive")
+    assert cleared.tolist() == [first + 1]
+    # then the mark stays on the robot that collided, and only on it
+    badge, _ = rec.column("/world/independence/robot/collided", "LineStrips2D:strips")
+    assert badge.tolist() == list(range(first + 1, len(replay.runs["independence"].steps) + 1))
+    assert not [e for e in rec.entities if e.startswith("/world/oracle/robot/collided")]
+
+
+def test_risk_is_log_q_over_alpha_and_ends_at_commit(trial):
+    replay, path = trial
+    rec = RecordingData(path)
+    for name, run in replay.runs.items():
+        tested = [s for s in run.steps if not s.committed]
+        t, values = rec.scalars(f"/risk/{entity_name(name)}")
+        assert t.tolist() == [s.step for s in tested]
+        expected = [max(np.log10(s.risk / replay.alpha), RISK_FLOOR) if s.risk else RISK_FLOOR
+                    for s in tested]  # fmt: skip
+        np.testing.assert_allclose(values, expected, rtol=1e-12)
+        assert ((values > 0) == [not s.go for s in tested]).all()  # stop above the line
+
+
+def test_a_bar_clear_of_the_zone_means_go(trial):
+    replay, _ = trial
+    r = replay.radius
+    for run in replay.runs.values():
+        for s in run.steps:
+            if s.decision_lo > r or s.decision_hi < -r:
+                assert s.risk < replay.alpha and s.go
 
 
 def test_decision_lanes_follow_the_worlds_and_name_interfaces(tmp_path):
@@ -242,19 +283,81 @@ def test_rows_dataframe_holds_every_row(batches):
     path, rows = batches["closedloop"]
     rec = RecordingData(path)
 
-    def column(entity: str, name: str):
+    def column(quantity: str, name: str):
+        entity = "/" + row_entity(quantity)
         (component,) = [c for c in rec.components(entity) if c.rstrip() == name]
         t, values = rec.column(entity, component, timeline="row")
         assert t.tolist() == list(range(len(rows)))
         return [v[0] for v in values]
 
-    assert [str(n) for n in column("/rows/condition", "interface name")] == [
-        r["interface"] for r in rows
-    ]
-    assert column("/rows/condition", "rho (correlation)") == [r["rho"] for r in rows]
-    assert column("/rows/result", "mean_stop_steps") == [
-        float(f"{r['mean_stop_steps']:.6g}") for r in rows
-    ]
+    assert [str(n) for n in column("interface", "name")] == [r["interface"] for r in rows]
+    assert column("rho", "value") == [r["rho"] for r in rows]
+    assert column("stop steps", "mean") == [shown(r["mean_stop_steps"]) for r in rows]
+    assert column("collisions", "count") == [r["collisions"] for r in rows]
+
+
+def test_rows_show_quantities_in_order_and_few_digits(batches):
+    for kind, first in (
+        ("closedloop", ["interface", "rho", "alpha", "collisions"]),
+        ("openloop", ["interface", "rho", "horizon [s]", "coverage"]),
+    ):
+        path, _ = batches[kind]
+        (view,) = [v for v in BlueprintLayout(path).views.values() if v["name"] == "rows"]
+        (order,) = view["properties"]["DataframeQuery"]["DataframeQuery:entity_order"]
+        assert order[: len(first)] == ["/" + row_entity(q) for q in first]
+        rec = RecordingData(path)
+        assert set(order) == {e for e in rec.entities if e.startswith("/rows/")}
+    assert shown(0.028409) == 0.028 and shown(153.3333) == 153.3 and shown(8.17284) == 8.173
+    assert shown(3000) == 3000 and shown(0.0) == 0.0
+
+
+def test_series_views_have_no_legend_and_round_x_labels(batches):
+    for kind in ("closedloop", "openloop", "sensitivity"):
+        path, _ = batches[kind]
+        rec = RecordingData(path)
+        series = [v for v in BlueprintLayout(path).views.values() if v["class"] == "TimeSeries"]
+        assert series
+        for view in series:
+            assert view["properties"]["PlotLegend"]["PlotLegend:visible"] == [False]
+            anchor = f"{view['origin']}/{X_RANGE}"
+            assert f"+ $origin/{X_RANGE}" in view["queries"]
+            timeline = next(t for t in ("rho_x100", "alpha_x100") if rec.scalars(anchor, t)[0].size)
+            t, _ = rec.scalars(anchor, timeline)
+            (r,) = view["properties"]["TimeAxis"]["TimeAxis:view_range"]
+            # the first point of the view (the labels count from it) is its left edge
+            assert t[0] == r["start"] and t[0] % 10 == 0
+            entities = [e for e in rec.entities if e.startswith(view["origin"] + "/")]
+            first = min(int(rec.scalars(e, timeline)[0].min()) for e in entities)
+            assert first == t[0]  # the time cursor opens on the left edge, clear of the data
+
+
+def test_closedloop_figures_show_what_differs(batches):
+    path, rows = batches["closedloop"]
+    rec = RecordingData(path)
+    names = [v["name"] for v in BlueprintLayout(path).views.values() if v["class"] == "2D"]
+    assert not [n for n in names if n.startswith("swept collisions")]
+    assert not [n for n in names if n.startswith("mean completion time")]
+    assert [n for n in names if n.startswith("collisions / the oracle's")]
+    base = "/plots/vs_rho/alpha_0.05/swept_only_per_10k/markers"
+    for m in [e for e in rec.entities if e.startswith(base)]:
+        name = str(rec.static(m, "interface")[0])
+        mine = sorted((r for r in rows if r["interface"] == name), key=lambda r: r["rho"])
+        expected = [1e4 * (r["swept_collisions"] - r["collisions"]) / r["trials"] for r in mine]
+        np.testing.assert_allclose(rec.static(m, "swept_only_per_10k"), expected)
+    base = "/plots/vs_rho/alpha_0.05/collisions_vs_oracle/markers"
+    oracle = {r["rho"]: r["collisions"] for r in rows if r["interface"] == "oracle"}
+    for m in [e for e in rec.entities if e.startswith(base)]:
+        name = str(rec.static(m, "interface")[0])
+        assert name != "oracle"
+        for rho, ratio in zip(
+            rec.static(m, "rho"), rec.static(m, "collisions_vs_oracle"), strict=True
+        ):
+            (r,) = [r for r in rows if r["interface"] == name and r["rho"] == rho]
+            assert ratio == pytest.approx(r["collisions"] / oracle[rho])
+    key = str(rec.static("/key", "TextDocument:text")[0])
+    assert "Mean completion time = 6 s + 0.2 s x mean stop steps" in key
+    for r in rows:
+        assert r["mean_completion_time_s"] == pytest.approx(6.0 + 0.2 * r["mean_stop_steps"])
 
 
 # ----------------------------------------------------------------------------- labels, colours

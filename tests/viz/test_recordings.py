@@ -18,6 +18,7 @@ from viz.recordings import trial as trial_recording
 from viz.recordings.readback import RecordingData
 from viz.recordings.rerun_io import entity_name, write_recording
 from viz.recordings.trial import record_trial
+from viz.recordings.trial_scene import RISK_FLOOR
 
 RERUN = Path(sys.executable).parent / "rerun"
 INDEX = 40  # at rho = +0.9 independence collides in this trial and the oracle does not
@@ -41,8 +42,9 @@ def trial_entities(names) -> set[str]:
             f"/world/{e}/prediction",
             f"/risk/{e}",
             f"/decision/{e}",
-            f"/errors/{e}/covariance",
         }
+        if not name.startswith("conformal"):  # an empirical law composes no covariance
+            out.add(f"/errors/{e}/covariance")
     return out
 
 
@@ -102,7 +104,7 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
     np.testing.assert_allclose(estimate[:, 1], [s["y_hat"] for s in longest], **F32)
     ns, _ = rec.column("/risk/alpha", "Scalars:scalars", timeline="sim_time")
     np.testing.assert_allclose(ns / 1e9, [s["t"] for s in longest], atol=1e-9)
-    np.testing.assert_array_equal(rec.scalars("/risk/alpha")[1], 0.05)
+    np.testing.assert_array_equal(rec.scalars("/risk/alpha")[1], 0.0)  # log10(q / alpha)
 
     for name, entry in document["interfaces"].items():
         e, steps = entity_name(name), entry["steps"]
@@ -110,14 +112,17 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
         assert steps_of(rec, f"/world/{e}/robot", "Boxes2D:centers").tolist() == [*k, len(k)]
         for entity, component in [
             (f"/world/{e}/prediction", "Points2D:positions"),
-            (f"/risk/{e}", "Scalars:scalars"),
             (f"/decision/{e}", "Scalars:scalars"),
-            (f"/decision/{e}", "TextLog:text"),
             (f"/errors/{e}/covariance", "LineStrips2D:strips"),
         ]:
             assert steps_of(rec, entity, component).tolist() == k, (entity, component)
-        # Scalars are float64: exact
-        np.testing.assert_array_equal(rec.scalars(f"/risk/{e}")[1], [s["risk"] for s in steps])
+        # risk: on the steps that tested q (not once committed); Scalars are float64
+        tested = [s for s in direct.runs[name].steps if not s.committed]
+        assert steps_of(rec, f"/risk/{e}", "Scalars:scalars").tolist() == [s.step for s in tested]
+        q = np.array([s.risk for s in tested])
+        with np.errstate(divide="ignore"):
+            expected = np.maximum(np.log10(q / 0.05), RISK_FLOOR)
+        np.testing.assert_array_equal(rec.scalars(f"/risk/{e}")[1], expected)
         np.testing.assert_array_equal(rec.scalars(f"/decision/{e}")[1], [s["go"] for s in steps])
         _, robot = rec.points(f"/world/{e}/robot", "Boxes2D:centers")
         ends = [s["robot_x"] for s in steps] + [direct.runs[name].steps[-1].robot_x_after]
@@ -126,11 +131,11 @@ def test_trial_recording_round_trips_the_step_records(cli_trial):
         _, mean = rec.points(f"/world/{e}/prediction")
         np.testing.assert_allclose(mean[:, 1], [s["pred_mean"] for s in steps], **F32)
         _, half = rec.points(f"/world/{e}/prediction", "Boxes2D:half_sizes")
-        np.testing.assert_allclose(
-            half[:, 1], [1.959963984540054 * s["pred_std"] for s in steps], rtol=1e-6
-        )
-        _, texts = rec.texts(f"/decision/{e}")
-        assert [("STOP" not in t) for t in texts] == [s["go"] for s in steps]
+        z = 1.6448536269514722  # the rule's interval at alpha 0.05: the 5% and 95% quantiles
+        np.testing.assert_allclose(half[:, 1], [z * s["pred_std"] for s in steps], rtol=1e-6)
+        _, texts = rec.texts("/log")
+        mine = [t for t in texts if t.startswith(f"{name}: ")]
+        assert [("STOP" not in t) for t in mine] == [s["go"] for s in steps]
         _, outcome = rec.texts(f"/outcome/{e}")
         assert len(outcome) == 1 and ("COLLIDED" in outcome[0]) == entry["outcome"]["collided"]
 
@@ -181,14 +186,16 @@ def test_interface_names_with_a_colon_and_a_non_gaussian_law(tmp_path):
     rec = RecordingData(path)
     assert trial_entities(names) <= rec.entities
     assert "/risk/budget_0.5" in rec.entities
+    assert "/errors/conformal/covariance" not in rec.entities
+    # its bar: the k-th smallest and largest predicted Y (k = ceil(alpha n)), as recorded
     run = r.runs["conformal"]
+    _, centres = rec.points("/world/conformal/prediction", "Boxes2D:centers")
     _, half = rec.points("/world/conformal/prediction", "Boxes2D:half_sizes")
-    law = r.interfaces["conformal"].predict(
-        np.array([s.y_hat for s in run.steps]),
-        np.array([s.v_hat for s in run.steps]),
-        np.array([s.tau for s in run.steps]),
-    )
-    np.testing.assert_allclose(half[:, 1], law.half_width(0.95), rtol=1e-6)
+    np.testing.assert_allclose(centres[:, 1] - half[:, 1], run.column("decision_lo"), atol=1e-5)
+    np.testing.assert_allclose(centres[:, 1] + half[:, 1], run.column("decision_hi"), atol=1e-5)
+    for s in run.steps:  # a bar clear of the zone means q < alpha
+        if s.decision_lo > r.radius or s.decision_hi < -r.radius:
+            assert s.risk < r.alpha
 
 
 def test_blueprint_is_stored_and_rerun_verifies_the_file(cli_trial):
@@ -446,6 +453,26 @@ def test_openloop_recording_round_trips_the_rows(cli, tmp_path):
 
 
 # ----------------------------------------------------------------------------- failures
+
+
+def test_record_collisions_counts_trials_of_the_whole_batch(cli, tmp_path):
+    """N is the number of recordings, whatever the grid: the batch's first N collided
+    trials, in order of rho, alpha, trial."""
+    out_dir = tmp_path / "run"
+    status, _, err = cli(
+        "closedloop",
+        "--trials=300",
+        "--rho=-0.9,0.9",
+        "--alpha=0.05,0.1",
+        "--interface=empirical",
+        "--record-collisions=2",
+        "--out",
+        str(out_dir),
+    )
+    assert status == 0, err
+    files = sorted(f.name for f in (out_dir / "recordings").iterdir())
+    assert len(files) == 2
+    assert all(f.startswith("collision_rho-0.9_alpha0.05_trial") for f in files)
 
 
 def test_record_collisions_writes_listed_trial_recordings(cli, tmp_path):

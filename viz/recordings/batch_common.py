@@ -3,10 +3,12 @@
 Each statistic is logged as Scalars on a sequence timeline that holds the parameter in
 hundredths (`rho_x100`: rho = -0.9 is -90; a finer scale such as `rho_x1000` when the
 values need it; the name is in the `timelines` property), one series per interface, the
-standard error as a child `se`; the rows themselves go to `rows` (one row of values per
-row on the `row` timeline, for the dataframe view) and `table` (markdown). The default
-tabs show figures (viz.recordings.plot) beside a key; a "series" tab shows the same numbers
-in Rerun's own time-series views, and "rows" the table.
+standard error as a child `se`; the rows themselves go to `rows` (one entity per quantity,
+one row of values per row on the `row` timeline, for the dataframe view) and `table`
+(markdown). The default tabs show figures (viz.recordings.plot) beside a key; a "series"
+tab shows the same numbers in Rerun's own time-series views beside a short key of its
+own (the views have no legend: the viewer's lists its entries alphabetically and over
+the data), and "rows" the table.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from viz.recordings.marks import emptiest_corner
 from viz.recordings.plot import Frame, legend_width_for, plot_view
 from viz.recordings.rerun_io import FLIP_Y
 
@@ -26,12 +27,6 @@ WINDOW_PX = (1600.0, 900.0)
 CONTENT_PX = WINDOW_PX[1] - 36.0 - 36.0 - 26.0  # top bar, time panel, tab bar
 TITLE_PX = 26.0
 KEY_SHARE = 0.25  # of the width, for the key beside a grid of figures
-CORNERS = {
-    "left_top": rrb.Corner2D.LeftTop,
-    "right_top": rrb.Corner2D.RightTop,
-    "left_bottom": rrb.Corner2D.LeftBottom,
-    "right_bottom": rrb.Corner2D.RightBottom,
-}
 
 
 def value_timeline(name: str, values) -> tuple[str, int]:
@@ -92,6 +87,42 @@ def style(stream, entity: str, color, name: str, width: float = 2.0) -> None:
     )
 
 
+X_RANGE = "x_range"  # the child of a series view's origin that sets its x axis
+
+
+def series_x_range(ticks) -> tuple[int, int]:
+    """The x range of a series view: the ticks with a margin, in round numbers.
+
+    rho_x100 from -90 to 90 gives (-100, 100); alpha_x100 at 1, 5, 10 gives (0, 11).
+    """
+    lo, hi = min(ticks), max(ticks)
+    span = max(hi - lo, 1)
+    step = 10 ** math.floor(math.log10(span))
+    x_lo = min(round_start(ticks), math.floor((lo - 0.05 * span) / step) * step)
+    x_hi = math.ceil((hi + 0.05 * span) / step) * step
+    return int(x_lo), int(x_hi)
+
+
+def log_x_range(stream, origin: str, timeline: str, ticks, value=None, name: str = "") -> None:
+    """The series `<origin>/x_range` from the view's first to its last x.
+
+    Rerun labels a sequence axis counting from the view's first point and puts the time
+    cursor on the timeline's first value: with this series first, the labels fall on
+    round values (#-100, #0, #100) and the cursor on the view's left edge, clear of the
+    data. With `value` None it lies far below the data (not seen); else it is a
+    reference line at `value` (a nominal level) named `name`.
+    """
+    x_lo, x_hi = series_x_range(ticks)
+    if value is None:
+        value, color, name = -1e12, (0, 0, 0, 0), "x range"
+    else:
+        color = (150, 150, 150)
+    stream.log(
+        f"{origin}/{X_RANGE}", rr.SeriesLines(colors=[color], names=[name], widths=1.0), static=True
+    )
+    send_series(stream, f"{origin}/{X_RANGE}", timeline, [x_lo, x_hi], [value, value])
+
+
 def axis_ticks(values, fmt: str) -> list[tuple[float, str]]:
     """Tick labels at the parameter values (at most about 9 of them labelled)."""
     values = sorted({float(v) for v in values})
@@ -141,8 +172,10 @@ def _config_property(config) -> rr.AnyValues:
     return rr.AnyValues(**values)
 
 
-def log_common(stream, rows: list[dict], recording_name: str, prop: str, config, timelines):
-    """Name, properties, the plots' flip and the rows (table and dataframe)."""
+def log_common(
+    stream, rows: list[dict], recording_name: str, prop: str, config, timelines, order=()
+) -> None:
+    """Name, properties, the plots' flip and the rows (table and dataframe; `log_rows`)."""
     stream.send_recording_name(recording_name)
     stream.send_property(prop, _config_property(config))
     stream.send_property("timelines", rr.AnyValues(**timelines))
@@ -150,60 +183,128 @@ def log_common(stream, rows: list[dict], recording_name: str, prop: str, config,
     stream.log(
         "table", rr.TextDocument(markdown_table(rows), media_type="text/markdown"), static=True
     )
-    log_rows(stream, rows)
+    log_rows(stream, rows, order)
 
 
-# The columns that say which condition a row is; the viewer sorts columns by name within
-# an entity and sizes each to its name, hence names that fit their values.
-CONDITION_COLUMNS = {
-    "interface": "interface name",
-    "rho": "rho (correlation)",
-    "alpha": "alpha (threshold)",
-    "horizon": "horizon [s]",
-    "trials": "trials",
+# The dataframe view sorts the columns of an entity by name and sizes each to its name:
+# each quantity is an entity of its own (the entities go in the order given), its columns
+# short words that sort as they should (count, per 10k, se per 10k; mean, se; estimate,
+# se; 0.5, 0.8),
+# each name padded to its values' width.
+ROW_COLUMNS: dict[str, tuple[str, str]] = {  # row key -> (quantity, column)
+    "interface": ("interface", "name"),
+    "rho": ("rho", "value"),
+    "alpha": ("alpha", "value"),
+    "horizon": ("horizon [s]", "value"),
+    "trials": ("trials", "count"),
+    "samples": ("samples", "count"),
+    "collisions": ("collisions", "count"),
+    "collisions_per_10k": ("collisions", "per 10k"),
+    "collisions_per_10k_se": ("collisions", "se per 10k"),
+    "swept_collisions": ("swept collisions", "count"),
+    "swept_collisions_per_10k": ("swept collisions", "per 10k"),
+    "swept_collisions_per_10k_se": ("swept collisions", "se per 10k"),
+    "mean_stop_steps": ("stop steps", "mean"),
+    "mean_stop_steps_se": ("stop steps", "se"),
+    "mean_completion_time_s": ("completion time [s]", "mean"),
+    "mean_completion_time_s_se": ("completion time [s]", "se"),
+    "timeouts": ("timeouts", "count"),
+    "nll": ("nll [nats]", "estimate"),
+    "nll_se": ("nll [nats]", "se"),
+    "brier": ("brier score", "estimate"),
+    "brier_se": ("brier score", "se"),
+    "ece": ("ece (15 bins)", "estimate"),
+    "ece_se": ("ece (15 bins)", "se"),
+    "variance": ("variance [m^2]", "value"),
+    "achieved_rho": ("achieved rho", "value"),
 }
-RESULT_NAMES = {
-    "nll": "nll [nats]",
-    "ece": "ece (15 bins)",
-    "brier": "brier score",
-    "variance": "variance [m^2]",
+ROW_GROUPS = {  # a nested row key -> its quantity (the column: the inner key)
+    "coverage": "coverage",
+    "analytic_coverage": "analytic coverage",
+    "component_coverage": "module coverage",
 }
 
 
-def log_rows(stream, rows: list[dict]) -> None:
+def row_column(key: str) -> tuple[str, str]:
+    """(quantity, column) of a flattened row key."""
+    if key in ROW_COLUMNS:
+        return ROW_COLUMNS[key]
+    outer, _, inner = key.partition(".")
+    if inner and outer in ROW_GROUPS:
+        return ROW_GROUPS[outer], inner
+    return key.replace("_", " ").replace(".", " "), "value"
+
+
+def shown(v: float) -> float:
+    """A value as the rows show it: 4 significant digits, at most 3 decimals.
+
+    The viewer writes more than 3 decimals in groups of three (0.028 409); the exact values
+    are in the series and `table`.
+    """
+    if not math.isfinite(v) or v == 0:
+        return v
+    decimals = min(3, max(0, 3 - math.floor(math.log10(abs(v)))))
+    return round(v, decimals)
+
+
+def row_entity(quantity: str) -> str:
+    return f"rows/{rr.escape_entity_path_part(quantity)}"
+
+
+def log_rows(stream, rows: list[dict], order=()) -> list[str]:
     """The rows for the dataframe view, one per row on the `row` timeline.
 
-    rows/condition holds what identifies a row (interface, rho, ...), rows/result the
-    rest, to 6 significant digits (the exact values are in the series and `table`).
+    Each quantity (rho, collisions, coverage, ...) is the entity rows/<quantity>, its
+    columns the row's values of it (`row_column`), numbers as `shown`.
+
+    Args:
+        order: The quantities to put first, in this order (the rest follow as they come).
+
+    Returns:
+        The entities, in the order the view shows them.
     """
     flat = [flatten(r) for r in rows]
     keys = list(dict.fromkeys(k for r in flat for k in r))
+    groups: dict[str, list[str]] = {}
+    for key in keys:
+        groups.setdefault(row_column(key)[0], []).append(key)
+    quantities = [q for q in order if q in groups] + [q for q in groups if q not in order]
     index = [rr.TimeColumn("row", sequence=np.arange(len(flat)))]
-    for entity, chosen in (
-        ("rows/condition", [k for k in keys if k in CONDITION_COLUMNS]),
-        ("rows/result", [k for k in keys if k not in CONDITION_COLUMNS]),
-    ):
+    entities = []
+    for quantity in quantities:
         columns = {}
-        for key in chosen:
+        for key in groups[quantity]:
             values = [r.get(key) for r in flat]
+            name = row_column(key)[1]
             if all(isinstance(v, str) for v in values):
-                columns[_column_name(key, values)] = values
+                columns[name] = values
             elif all(_is_number(v) for v in values):
-                rounded = [float(f"{number(v):.6g}") for v in values]
-                columns[_column_name(key, rounded)] = np.array(rounded)
-        if flat and columns:
-            stream.send_columns(entity, indexes=index, columns=rr.AnyValues.columns(**columns))
+                columns[name] = np.array([shown(number(v)) for v in values])
+        if not (flat and columns):
+            continue
+        widths = {name: _width(name, v) for name, v in columns.items()}
+        header = len(f"/rows/{quantity}")  # the entity's header spans its columns
+        short = max(0, header - sum(widths.values()) - 2 * (len(widths) - 1))
+        last = list(columns)[-1]
+        named = {
+            name + " " * (widths[name] - len(name) + (short if name == last else 0)): v
+            for name, v in columns.items()
+        }
+        stream.send_columns(
+            row_entity(quantity), indexes=index, columns=rr.AnyValues.columns(**named)
+        )
+        entities.append("/" + row_entity(quantity))
+    return entities
 
 
 def _is_number(v) -> bool:
     return v is None or (isinstance(v, int | float) and not isinstance(v, bool))
 
 
-def _column_name(key: str, values) -> str:
-    """A column name at least as wide as its widest value (the viewer cuts the rest)."""
-    name = CONDITION_COLUMNS.get(key) or RESULT_NAMES.get(key) or key.replace(".", "_")
-    widest = max((len(f"{v!r}" if isinstance(v, str) else f"{v:g}") for v in values), default=0)
-    return name + " " * max(0, widest - len(name))
+def _width(name: str, values) -> int:
+    """The width a column needs: its name or its widest value (the viewer cuts the rest)."""
+    texts = [f'"{v}"' if isinstance(v, str) else f"{v:g}" for v in values]
+    return max([len(name), *(len(t) for t in texts)])
 
 
 def figure_grid(n: int) -> tuple[int, bool]:
@@ -239,50 +340,65 @@ def figure_views(specs, frame: Frame) -> list[rrb.View]:
     return [plot_view(entity, title, frame) for entity, title in specs]
 
 
-def series_view(origin: str, entities: list[str], name: str, ticks, points, height_px: float):
-    """A native time-series view of exactly these series (no wildcard: no `se` lines).
+def series_view(origin: str, entities: list[str], name: str, ticks, points):
+    """A native time-series view of exactly these series and the origin's `x_range`.
+
+    No wildcard: no `se` lines. No legend: the tab's key names the colours, in the
+    figures' order (the viewer's legend lists series alphabetically, over the data).
 
     Args:
         ticks: The parameter's timeline values (the x axis spans them, in round numbers).
-        points: (tick, value) of every point, to keep the legend off the data.
-        height_px: The view's height at the default layout (room for the legend).
+        points: (tick, value) of every point: the y axis spans them with a 5% margin.
     """
-    lo, hi = min(ticks), max(ticks)
-    span = max(hi - lo, 1)
-    step = 10 ** math.floor(math.log10(span))  # rho_x100 from -90 to 90: [-100, 100]
-    x_lo = min(round_start(ticks), math.floor((lo - 0.05 * span) / step) * step)
-    x_hi = math.ceil((hi + 0.05 * span) / step) * step
-    xs, ys = zip(*points, strict=True) if points else ((0,), (0.0,))
+    x_lo, x_hi = series_x_range(ticks)
+    ys = [y for _, y in points] or [0.0]
     y_lo, y_hi = min(ys), max(ys)
     if y_hi - y_lo < 1e-12:
         y_lo, y_hi = y_lo - 1.0, y_hi + 1.0
-    legend = min((21.0 * len(entities) + 14.0) / max(height_px - 40.0, 1.0), 0.6)
-    headroom = (y_hi - y_lo) * legend * 1.1 / (1.0 - legend)  # the legend fits above the data
-    top = y_hi + headroom
-    corner = emptiest_corner(xs, ys, (x_lo, x_hi), (y_lo, top), 0.45, legend)
+    margin = 0.05 * (y_hi - y_lo)
     return rrb.TimeSeriesView(
         origin=origin,
-        contents=[f"+ $origin/{e}" for e in entities],
+        contents=[f"+ $origin/{e}" for e in [*entities, X_RANGE]],
         name=name,
-        axis_y=rrb.ScalarAxis(range=(y_lo - 0.05 * (y_hi - y_lo), top)),
+        axis_y=rrb.ScalarAxis(range=(y_lo - margin, y_hi + margin)),
         axis_x=rrb.TimeAxis(
             view_range=rrb.TimeRange(
-                start=rrb.TimeRangeBoundary.absolute(seq=int(x_lo)),
-                end=rrb.TimeRangeBoundary.absolute(seq=int(x_hi)),
+                start=rrb.TimeRangeBoundary.absolute(seq=x_lo),
+                end=rrb.TimeRangeBoundary.absolute(seq=x_hi),
             )
         ),
-        plot_legend=rrb.PlotLegend(corner=CORNERS[corner]),
+        plot_legend=rrb.PlotLegend(visible=False),
     )
 
 
-def series_height(n_views: int, cols: int) -> float:
-    """Height [px] of each of n views in a grid of `cols` columns, at the default layout."""
-    return CONTENT_PX / -(-n_views // cols) - TITLE_PX
+def series_key(interfaces, color_word, timeline: str, scale: int, x: str, first, extra=()) -> str:
+    """The key of a series tab: the colours in the figures' order and the x axis."""
+    lines = [
+        "#### Series",
+        "",
+        f"The same numbers in Rerun's time-series views, against the `{timeline}` timeline",
+        f"({x} x {scale}: #{round(first * scale)} is {x} = {first:g}). Hover a point for",
+        "its value.",
+        "",
+        "Colours: " + ", ".join(f"{n} {color_word(n)}" for n in interfaces) + ".",
+        *extra,
+    ]
+    return "\n".join(lines) + "\n"
 
 
-def rows_view() -> rrb.View:
+def row_entities(rows: list[dict], order=()) -> list[str]:
+    """The entities `log_rows` writes for these rows, in its order."""
+    quantities = list(dict.fromkeys(row_column(k)[0] for r in rows for k in flatten(r)))
+    quantities = [q for q in order if q in quantities] + [q for q in quantities if q not in order]
+    return ["/" + row_entity(q) for q in quantities]
+
+
+def rows_view(rows: list[dict], order=()) -> rrb.View:
+    """The dataframe of the rows, its quantities in `log_rows`' order."""
     return rrb.DataframeView(
-        origin="/rows", name="rows", query=rrb.archetypes.DataframeQuery(timeline="row")
+        origin="/rows",
+        name="rows",
+        query=rrb.archetypes.DataframeQuery(timeline="row", entity_order=row_entities(rows, order)),
     )
 
 

@@ -6,14 +6,22 @@ mean_completion_time_s, timeouts):
 
     vs_rho/alpha_<a>/<stat>/<i>        mean, on rho_x100;  .../<i>/se  its standard error
     vs_alpha/rho_<r>/<stat>/<i>[/se]   against alpha_x100 (only when several alphas)
-    plots/vs_<x>/.../<stat>/...        the figures (markers carry hover values)
-    rows, table                        the rows (dataframe; markdown)
-    key                                the description panel
+    vs_<x>/.../<stat>/x_range          the series view's x range (batch_common.log_x_range)
+    plots/vs_<x>/.../<figure>/...      the figures (markers carry hover values)
+    rows/<quantity>, table             the rows (dataframe; markdown)
+    key, series_key                    the description panels
 
 The figures go along the parameter with more values: rho for `closedloop`, alpha for the
 paper's threshold-sensitivity study (rho = +-0.9, three alphas), which therefore opens on
-its alpha study. A statistic that is 0 in every row (timeouts, usually) keeps its series
-but gets no figure; the key says so.
+its alpha study. They are (`FIGURES`): collisions per 10k trials; each interface's
+collisions relative to the oracle's in the same matched trials (when the oracle is run),
+which spreads the rates near zero that the first figure crushes; the collisions only the
+swept (continuous-time) test finds, the difference of its count and the discrete one's
+(swept collisions include every discrete one), instead of a near copy of the first figure;
+mean stop steps; mean completion time only when it is not mean stop steps shifted (when
+every row's completion time is the same drive time plus dt x its stop steps, the key says
+so instead); timeouts when there are any. A figure whose values are 0 in every row is
+named in the key instead of drawn.
 """
 
 from __future__ import annotations
@@ -24,10 +32,9 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from viz.recordings import batch_common as bc
-from viz.recordings.palette import COLOR_WORDS, interface_color
+from viz.recordings.palette import ALPHA, color_word, interface_color
 from viz.recordings.plot import Series, log_plot
 from viz.recordings.rerun_io import (
     application_id_of,
@@ -44,6 +51,26 @@ CLOSEDLOOP_STATS: dict[str, str] = {  # statistic -> axis label
     "mean_completion_time_s": "mean completion time [s]",
     "timeouts": "timeouts [trials]",
 }
+FIGURES: dict[str, str] = {  # figure -> axis label
+    "collisions_per_10k": "collisions per 10k trials",
+    "collisions_vs_oracle": "collisions / the oracle's",
+    "swept_only_per_10k": "swept-only collisions per 10k trials",
+    "mean_stop_steps": "mean stop steps",
+    "mean_completion_time_s": "mean completion time [s]",
+    "timeouts": "timeouts [trials]",
+}
+ROW_ORDER = (
+    "interface",
+    "rho",
+    "alpha",
+    "collisions",
+    "swept collisions",
+    "stop steps",
+    "completion time [s]",
+    "timeouts",
+    "trials",
+)
+REFERENCE = "oracle"  # the interface the ratios are to
 
 
 @dataclass(frozen=True)
@@ -81,11 +108,75 @@ class ClosedLoopStudy:
         self.figure_slices = [s for s in self.slices if s.x_key == axis]
         if axis == "alpha":  # the collisions story first
             self.figure_slices.sort(key=lambda s: -s.fixed)
-        self.drawn = [
+        self.dt = getattr(config, "dt", None)
+        self.drive_s = self._drive_time()
+        self.shown = [  # the raw statistics of the series tabs: those not 0 everywhere
             stat
             for stat in CLOSEDLOOP_STATS
             if any(bc.finite(r.get(stat)) and r[stat] != 0 for r in rows)
         ]
+        self.candidates = [f for f in FIGURES if self._wanted(f)]
+        self.drawn = [
+            f
+            for f in self.candidates
+            if any(
+                bc.finite(v) and v != 0
+                for s in self.figure_slices
+                for _, values, _ in self.figure_series(s, f)
+                for v in values
+            )
+        ]
+
+    def _wanted(self, figure: str) -> bool:
+        if figure == "collisions_vs_oracle":
+            return REFERENCE in self.interfaces and len(self.interfaces) > 1
+        if figure == "swept_only_per_10k":
+            return all(bc.finite(r.get("swept_collisions")) for r in self.rows)
+        if figure == "mean_completion_time_s":
+            return self.drive_s is None
+        return True
+
+    def _drive_time(self) -> float | None:
+        """The time every trial drives [s], when each row's mean completion time is it plus
+        dt x its mean stop steps (no timeouts: every robot drives the same distance);
+        else None."""
+        if not self.dt or not self.rows:
+            return None
+        gaps = []
+        for r in self.rows:
+            t, stop = r.get("mean_completion_time_s"), r.get("mean_stop_steps")
+            if not (bc.finite(t) and bc.finite(stop)) or r.get("timeouts"):
+                return None
+            gaps.append(t - self.dt * stop)
+        if max(gaps) - min(gaps) > 1e-6 * max(1.0, abs(gaps[0])):
+            return None
+        return gaps[0]
+
+    def figure_series(self, s: Slice, figure: str) -> list[tuple[str, list, list | None]]:
+        """(interface, values, standard errors or None) of each line of one figure."""
+        out = []
+        reference = {r[s.x_key]: r for r in self.mine(s, REFERENCE)}
+        for name in self.interfaces:
+            mine = self.mine(s, name)
+            if not mine or (figure == "collisions_vs_oracle" and name == REFERENCE):
+                continue
+            if figure == "collisions_vs_oracle":
+                ref = [reference.get(r[s.x_key], {}).get("collisions") for r in mine]
+                values = [
+                    r["collisions"] / o if bc.finite(o) and o > 0 else None
+                    for r, o in zip(mine, ref, strict=True)
+                ]
+                out.append((name, values, None))
+            elif figure == "swept_only_per_10k":
+                # the trials the swept test counts and the discrete one does not (the swept
+                # test includes the end of each step: it finds every discrete collision)
+                p = [(r["swept_collisions"] - r["collisions"]) / r["trials"] for r in mine]
+                se = [(q * (1 - q) / r["trials"]) ** 0.5 for q, r in zip(p, mine, strict=True)]
+                out.append((name, [1e4 * q for q in p], [1e4 * e for e in se]))
+            else:
+                se = [r.get(f"{figure}_se") for r in mine] if f"{figure}_se" in mine[0] else None
+                out.append((name, [r.get(figure) for r in mine], se))
+        return out
 
     def _slice(self, x_key: str, fixed_key: str, fixed: float) -> Slice:
         rows = [r for r in self.rows if r[fixed_key] == fixed]
@@ -104,7 +195,7 @@ def record_closedloop(path: Path, config, rows: list[dict]) -> None:
         rows: The closed-loop JSON rows (one per rho x interface x alpha).
     """
     study = ClosedLoopStudy(config, rows)
-    frame = bc.figure_frame(len(study.drawn), study.interfaces)
+    frame = bc.figure_frame(len(study.drawn), [*study.interfaces, "oracle = 1"])
     recording_id = content_id("closedloop", json.dumps(rows, sort_keys=True, default=str))
     write_recording(
         Path(path),
@@ -129,17 +220,24 @@ def _log(stream, study: ClosedLoopStudy, frame) -> None:
             "alpha_timeline": alpha_timeline,
             "alpha_scale": alpha_scale,
         },
+        ROW_ORDER,
     )
     for s in study.slices:
         _log_series(stream, study, s)
     for s in study.figure_slices:
-        for stat in study.drawn:
-            _log_figure(stream, study, s, stat, frame)
+        for figure in study.drawn:
+            _log_figure(stream, study, s, figure, frame)
     stream.log("key", _key(study), static=True)
+    x = study.figure_slices[0].x_key
+    timeline, scale = study.timelines[x]
+    first = min(r[x] for r in study.rows)
+    text = bc.series_key(study.interfaces, color_word, timeline, scale, x, first)
+    stream.log("series_key", rr.TextDocument(text, media_type="text/markdown"), static=True)
 
 
 def _log_series(stream, study: ClosedLoopStudy, s: Slice) -> None:
     timeline, scale = study.timelines[s.x_key]
+    all_ticks = bc.ticks_of(sorted({r[s.x_key] for r in s.rows}), scale)
     for stat in CLOSEDLOOP_STATS:
         for i, name in enumerate(study.interfaces):
             mine = study.mine(s, name)
@@ -152,74 +250,72 @@ def _log_series(stream, study: ClosedLoopStudy, s: Slice) -> None:
             se = [r.get(f"{stat}_se") for r in mine]
             if any(bc.finite(v) for v in se):
                 bc.send_series(stream, f"{entity}/se", timeline, ticks, se)
+        bc.log_x_range(stream, f"{s.prefix}/{stat}", timeline, all_ticks)
 
 
-def _log_figure(stream, study: ClosedLoopStudy, s: Slice, stat: str, frame) -> None:
+def _log_figure(stream, study: ClosedLoopStudy, s: Slice, figure: str, frame) -> None:
     series = []
-    for i, name in enumerate(study.interfaces):
-        mine = study.mine(s, name)
-        if not mine:
-            continue
-        se = [bc.number(r.get(f"{stat}_se")) for r in mine]
+    for name, values, se in study.figure_series(s, figure):
+        i = study.interfaces.index(name)
+        x = np.array([r[s.x_key] for r in study.mine(s, name)], dtype=float)
         series.append(
             Series(
                 name,
                 interface_color(name, i),
-                np.array([r[s.x_key] for r in mine], dtype=float),
-                np.array([bc.number(r[stat]) for r in mine]),
-                np.array(se) if f"{stat}_se" in mine[0] else None,
+                x,
+                np.array([bc.number(v) for v in values]),
+                None if se is None else np.array([bc.number(v) for v in se]),
             )
         )
+    if figure == "collisions_vs_oracle":
+        xs = np.array(sorted({r[s.x_key] for r in s.rows}), dtype=float)
+        series.append(Series("oracle = 1", ALPHA, xs, np.ones(xs.size), style="reference"))
     fmt = "+g" if s.x_key == "rho" else "g"
     log_plot(
         stream,
-        f"plots/{s.prefix}/{stat}",
+        f"plots/{s.prefix}/{figure}",
         series,
         frame=frame,
         x_ticks=bc.axis_ticks([r[s.x_key] for r in s.rows], fmt),
         x_label=s.x_key,
-        y_label=CLOSEDLOOP_STATS[stat],
-        hover={"x": s.x_key, "y": stat},
+        y_label=FIGURES[figure],
+        y_range=(0.0, 1.0) if figure in ("collisions_vs_oracle", "swept_only_per_10k") else None,
+        hover={"x": s.x_key, "y": figure},
     )
 
 
 def _blueprint(study: ClosedLoopStudy, frame):
     tabs = []
     for s in study.figure_slices:
-        specs = [
-            (f"plots/{s.prefix}/{stat}", f"{CLOSEDLOOP_STATS[stat]} {s.title}")
-            for stat in study.drawn
-        ]
+        specs = [(f"plots/{s.prefix}/{f}", f"{FIGURES[f]} {s.title}") for f in study.drawn]
         tabs.append(bc.figure_tab(s.title, bc.figure_views(specs, frame), "key"))
     for s in study.figure_slices:
         tabs.append(_series_tab(study, s))
-    tabs.append(bc.rows_view())
+    tabs.append(bc.rows_view(study.rows, ROW_ORDER))
     return bc.batch_blueprint(tabs, study.timelines[study.figure_slices[0].x_key][0])
 
 
 def _series_tab(study: ClosedLoopStudy, s: Slice):
-    timeline, scale = study.timelines[s.x_key]
-    cols = bc.figure_grid(len(study.drawn))[0]
+    scale = study.timelines[s.x_key][1]
     views = []
-    for stat in study.drawn:
+    for stat in study.shown:
         points = [(round(r[s.x_key] * scale), r[stat]) for r in s.rows if bc.finite(r.get(stat))]
         views.append(
             bc.series_view(
                 f"/{s.prefix}/{stat}",
                 [entity_name(n) for n in study.interfaces if study.mine(s, n)],
-                f"{CLOSEDLOOP_STATS[stat]} (x: {s.x_key} x {scale}, on {timeline})",
+                f"{CLOSEDLOOP_STATS[stat]} {s.title}",
                 [round(v * scale) for v in sorted({r[s.x_key] for r in s.rows})],
                 points,
-                bc.series_height(len(study.drawn), cols),
             )
         )
-    return rrb.Grid(*views, grid_columns=cols, name=f"series {s.title}")
+    return bc.figure_tab(f"series {s.title}", views, "series_key")
 
 
 def _key(study: ClosedLoopStudy):
     trials = getattr(study.config, "trials", "?")
     x = study.figure_slices[0].x_key
-    skipped = [CLOSEDLOOP_STATS[stat] for stat in CLOSEDLOOP_STATS if stat not in study.drawn]
+    skipped = [FIGURES[f] for f in study.candidates if f not in study.drawn]
     other = "alpha" if x == "rho" else "rho"
     lines = [
         f"#### {'Threshold study: closed loop' if x == 'alpha' else 'Closed loop'}, {trials}"
@@ -227,10 +323,33 @@ def _key(study: ClosedLoopStudy):
         "",
         f"Each figure: a statistic against **{x}** (ticks at the values run), one line per",
         f"interface, at one {other} per tab. Bars: \u00b11 Monte Carlo standard error.",
-        "Hover a marker for its interface, value and se.",
+        "Click a marker for its interface, value and se (the selection panel).",
+    ]
+    if "collisions_vs_oracle" in study.candidates:
+        lines += [
+            "",
+            "**collisions / the oracle's**: each interface's collision count over the",
+            "oracle's in the same trials (dashed: equal; none where the oracle has none;",
+            "no bars).",
+        ]
+    if "swept_only_per_10k" in study.candidates:
+        lines += [
+            "",
+            "**swept-only collisions**: trials whose boxes touch only between steps, found",
+            "by the swept (continuous-time) test and not the discrete one; the swept count",
+            "is the collisions count plus these.",
+        ]
+    if study.drive_s is not None:
+        lines += [
+            "",
+            f"Mean completion time = {study.drive_s:g} s + {study.dt:g} s x mean stop steps in",
+            "every row (no timeouts: every robot drives the same distance), so it has no",
+            "figure of its own; its numbers are in **series** and **rows**.",
+        ]
+    lines += [
         "",
         "Colours: "
-        + ", ".join(f"{n} {COLOR_WORDS.get(n.partition(':')[0], 'pink')}" for n in study.interfaces)
+        + ", ".join(f"{n} {color_word(n)}" for n in study.interfaces)
         + " (the same in every recording; none is used for go, stop or collision).",
     ]
     if skipped:
@@ -238,7 +357,7 @@ def _key(study: ClosedLoopStudy):
     timeline, scale = study.timelines[x]
     lines += [
         "",
-        f"**series**: the same numbers in Rerun's time-series views, against the `{timeline}`",
-        f"timeline ({x} x {scale}). **rows**: every result row.",
+        "**series**: the statistics as run in Rerun's time-series views, against the",
+        f"`{timeline}` timeline ({x} x {scale}). **rows**: every result row.",
     ]
     return rr.TextDocument("\n".join(lines) + "\n", media_type="text/markdown")

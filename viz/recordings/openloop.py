@@ -8,8 +8,11 @@ with ':' written as '_'):
     h_<h>/{nll,brier,ece,variance}/<i>
     h_<h>/component_coverage/{position,velocity}
     h_<h>/achieved_rho
+    h_<h>/<stat>/x_range               the series view's x range (the nominal level, for
+                                       coverage; batch_common.log_x_range)
     plots/h_<h>/...                    the figures (markers carry hover values)
-    rows, table, key                   the rows (dataframe; markdown) and the key
+    rows/<quantity>, table             the rows (dataframe; markdown)
+    key, series_key                    the description panels
 
 Tabs: "coverage" (the default: each level and each module's own coverage), "scores" (NLL,
 Brier, ECE, variance), "series" (Rerun's time-series views), "rows".
@@ -25,7 +28,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from viz.recordings import batch_common as bc
-from viz.recordings.palette import ALPHA, COLOR_WORDS, interface_color
+from viz.recordings.palette import ALPHA, color_word, interface_color
 from viz.recordings.plot import Frame, Series, log_plot
 from viz.recordings.rerun_io import (
     application_id_of,
@@ -42,6 +45,21 @@ OPENLOOP_STATS: dict[str, str] = {
     "variance": "predicted variance [m^2]",
 }
 MODULE_COLORS = {"position": (230, 230, 230), "velocity": (200, 170, 90)}
+MODULE_WIDTHS = {"position": 2.6, "velocity": 1.0}  # position drawn wide, velocity on it
+ROW_ORDER = (
+    "interface",
+    "rho",
+    "horizon [s]",
+    "coverage",
+    "analytic coverage",
+    "nll [nats]",
+    "brier score",
+    "ece (15 bins)",
+    "variance [m^2]",
+    "module coverage",
+    "achieved rho",
+    "samples",
+)
 
 
 class OpenLoopStudy:
@@ -106,6 +124,7 @@ def _log(stream, study: OpenLoopStudy) -> None:
         "openloop",
         study.config,
         {"rho_timeline": study.timeline, "rho_scale": study.scale},
+        ROW_ORDER,
     )
     for h in study.horizons:
         prefix = f"h_{h:g}"
@@ -114,7 +133,29 @@ def _log(stream, study: OpenLoopStudy) -> None:
         for stat in OPENLOOP_STATS:
             _log_score(stream, study, h, prefix, stat)
         _log_components(stream, study, h, prefix)
+        ticks = bc.ticks_of(study.rhos(h), study.scale)
+        for level in study.levels:
+            bc.log_x_range(
+                stream,
+                f"{prefix}/coverage_{level}",
+                study.timeline,
+                ticks,
+                float(level),
+                f"nominal {level}",
+            )
+        for stat in OPENLOOP_STATS:
+            bc.log_x_range(stream, f"{prefix}/{stat}", study.timeline, ticks)
     stream.log("key", _key(study), static=True)
+    text = bc.series_key(
+        study.interfaces,
+        color_word,
+        study.timeline,
+        study.scale,
+        "rho",
+        min(r["rho"] for r in study.rows),
+        ["", "Grey, in the coverage views: the nominal level."],
+    )
+    stream.log("series_key", rr.TextDocument(text, media_type="text/markdown"), static=True)
 
 
 def _log_coverage(stream, study: OpenLoopStudy, h: float, prefix: str, level: str) -> None:
@@ -194,7 +235,15 @@ def _log_components(stream, study: OpenLoopStudy, h: float, prefix: str) -> None
         entity = f"{prefix}/component_coverage/{part}"
         bc.style(stream, entity, color, f"{part} module")
         bc.send_series(stream, entity, study.timeline, ticks, values)
-        series.append(Series(f"{part} module", color, x, np.array([bc.number(v) for v in values])))
+        series.append(
+            Series(
+                f"{part} module",
+                color,
+                x,
+                np.array([bc.number(v) for v in values]),
+                width=MODULE_WIDTHS[part],
+            )
+        )
     nominal = study.nominal
     series.append(
         Series(f"nominal {nominal:g}", ALPHA, x, np.full(x.size, nominal), style="reference")
@@ -207,7 +256,7 @@ def _log_components(stream, study: OpenLoopStudy, h: float, prefix: str) -> None
         x_ticks=bc.axis_ticks(rhos, "+g"),
         x_label="rho",
         y_label=f"coverage of each module's own {nominal:g} interval",
-        y_range=(nominal - 0.1, min(1.0, nominal + 0.05)),
+        y_range=(nominal - 0.02, min(1.0, nominal + 0.02)),
         hover={"x": "rho", "y": "coverage"},
     )
     if all(bc.finite(first[rho].get("achieved_rho")) for rho in rhos):
@@ -233,7 +282,7 @@ def _blueprint(study: OpenLoopStudy) -> rrb.Blueprint:
         specs = [(f"plots/{p}/{stat}", f"{label} vs rho") for stat, label in OPENLOOP_STATS.items()]
         tabs.append(bc.figure_tab(f"scores (h = {h:g} s)", bc.figure_views(specs, frame), "key"))
         tabs.append(_series_tab(study, h))
-    tabs.append(bc.rows_view())
+    tabs.append(bc.rows_view(study.rows, ROW_ORDER))
     return bc.batch_blueprint(tabs, study.timeline)
 
 
@@ -258,13 +307,12 @@ def _series_tab(study: OpenLoopStudy, h: float) -> rrb.Container:
             bc.series_view(
                 f"/{p}/{stat}",
                 [entity_name(n) for n in at],
-                f"{label} (x: rho x {study.scale}, on {study.timeline})",
+                f"{label} vs rho",
                 ticks,
                 points,
-                bc.series_height(len(specs), 4),
             )
         )
-    return rrb.Grid(*views, grid_columns=4, name=f"series (h = {h:g} s)")
+    return bc.figure_tab(f"series (h = {h:g} s)", views, "series_key")
 
 
 def _key(study: OpenLoopStudy) -> rr.TextDocument:
@@ -278,11 +326,12 @@ def _key(study: OpenLoopStudy) -> rr.TextDocument:
         "the same under every interface: each module is calibrated whatever rho.",
         "",
         "**scores**: Gaussian NLL, Brier score and ECE of the conflict risk, and the",
-        "variance each interface predicts. Hover a marker for its values.",
+        "variance each interface predicts. Click a marker for its values.",
         "",
         "Colours: "
-        + ", ".join(f"{n} {COLOR_WORDS.get(n.partition(':')[0], 'pink')}" for n in study.interfaces)
-        + "; white and gold: the position and velocity modules.",
+        + ", ".join(f"{n} {color_word(n)}" for n in study.interfaces)
+        + "; white and gold: the position and velocity modules (white drawn wide under",
+        "gold: a white rim round gold where they coincide).",
         "",
         f"**series**: the same numbers in Rerun's time-series view, on `{study.timeline}`",
         f"(rho x {study.scale}). **rows**: every result row.",

@@ -40,6 +40,8 @@ class Series:
         style: "line" (line and markers), "marks" (short horizontal marks, e.g. an
             analytic value) or "reference" (dashed line, e.g. a nominal level).
         in_legend: Whether the legend lists it.
+        width: Line and marker size relative to the default (a wider series drawn first
+            shows round a narrower one that coincides with it).
     """
 
     name: str
@@ -49,6 +51,7 @@ class Series:
     se: np.ndarray | None = None
     style: str = "line"
     in_legend: bool = True
+    width: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -221,9 +224,8 @@ def _log_series(stream, entity, series: list[Series], scale: _Scale, hover: dict
             pieces = [np.column_stack([x, y])]
         strips += pieces
         colors += [s.color] * len(pieces)
-        radii += [0.6 if s.style == "reference" else LINE_PX if s.style == "line" else 1.4] * len(
-            pieces
-        )
+        radius = 0.6 if s.style == "reference" else LINE_PX if s.style == "line" else 1.4
+        radii += [radius * s.width] * len(pieces)
         if s.style != "line":
             continue
         se = None if s.se is None else np.asarray(s.se, dtype=float)[ok]
@@ -237,7 +239,12 @@ def _log_series(stream, entity, series: list[Series], scale: _Scale, hover: dict
                 bar_colors += [s.color] * 3
         stream.log(
             f"{entity}/markers/{k}",
-            rr.Points2D(np.column_stack([x, y]), colors=[s.color], radii=MARKER_PX, draw_order=3.0),
+            rr.Points2D(
+                np.column_stack([x, y]),
+                colors=[s.color],
+                radii=MARKER_PX * s.width,
+                draw_order=3.0 + 0.01 * k,  # later series on top
+            ),
             rr.AnyValues(**values),
             static=True,
         )
