@@ -16,7 +16,13 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.composition import correlated_sum_variance, covariance_sum_variance
+from estimators.composition import (
+    budget_sum_variance,
+    correlated_sum_variance,
+    covariance_sum_variance,
+    independent_sum_variance,
+    worst_case_sum_variance,
+)
 from estimators.modules import MarginalReport
 from estimators.predictions import EmpiricalPrediction, GaussianPrediction
 
@@ -93,9 +99,7 @@ class Independence(Interface):
     kind = "independence"
 
     def composed_variance(self, horizon):
-        h = np.asarray(horizon, dtype=float)
-        sp, sv = self.reports.sigma_p, self.reports.sigma_v
-        return sp * sp + h * h * sv * sv
+        return independent_sum_variance((self.reports.sigma_p, self.reports.sigma_v), horizon)
 
     def assumed_covariance(self, horizon):
         return _cov(self.reports.sigma_p, self.reports.sigma_v, 0.0)
@@ -156,9 +160,7 @@ class Robust(Interface):
     kind = "robust"
 
     def composed_variance(self, horizon):
-        h = np.asarray(horizon, dtype=float)
-        s = self.reports.sigma_p + np.abs(h) * self.reports.sigma_v
-        return s * s
+        return worst_case_sum_variance((self.reports.sigma_p, self.reports.sigma_v), horizon)
 
     def assumed_covariance(self, horizon):
         sp, sv = self.reports.sigma_p, self.reports.sigma_v
@@ -186,9 +188,8 @@ class Budget(Interface):
         return f"budget:{format_parameter(self.bound)}"
 
     def composed_variance(self, horizon):
-        h = np.asarray(horizon, dtype=float)
-        sp, sv = self.reports.sigma_p, self.reports.sigma_v
-        return sp * sp + h * h * sv * sv + 2.0 * np.abs(h) * self.bound * sp * sv
+        sigmas = (self.reports.sigma_p, self.reports.sigma_v)
+        return budget_sum_variance(sigmas, self.bound, horizon)
 
     def assumed_covariance(self, horizon):
         sp, sv = self.reports.sigma_p, self.reports.sigma_v

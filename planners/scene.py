@@ -62,6 +62,7 @@ class ScenePlan:
     obstacles: tuple[ObstaclePlan, ...]
     risk: np.ndarray  # the combined risk
     go: np.ndarray
+    committed: np.ndarray  # every crossing committed: the robot goes whatever the risk
 
 
 @dataclass(frozen=True)
@@ -121,4 +122,4 @@ class ScenePlanner:
             open_risks.append(np.where(committed, 0.0, risk) if len(self.crossings) > 1 else risk)
         combined = combine_risks(open_risks, self.combine)
         go = committed_all | (combined < self.alpha)
-        return ScenePlan(tuple(plans), combined, go)
+        return ScenePlan(tuple(plans), combined, go, committed_all)

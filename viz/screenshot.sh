@@ -12,7 +12,12 @@
 #   docs/trial_1280x720.png, docs/trial_timeout_1280x720.png
 #       the same two pictures in a 1280x720 window;
 #   docs/closedloop.png, docs/openloop.png, docs/sensitivity.png
-#       the recordings of `composim paper --quick`, each on its default tab.
+#       the recordings of `composim paper --quick`, each on its default tab;
+#   docs/scene_diagonal.png, docs/scene_intersection.png
+#       scene trials at rho = +0.9 (diagonal trial 61, intersection trial 35), at the step
+#       whose move collided (independence is hit, the oracle is not);
+#   docs/scene_crosswalk_1280x720.png
+#       crosswalk trial 179 at rho = +0.9 in a 1280x720 window, at its collision step.
 #
 # Trial K of the default batch at rho = +0.9 is one where the independence interface
 # collides and the oracle (and empirical, robust) do not. Find others with
@@ -44,6 +49,10 @@ mkdir -p "$OUT"
   --interface independence,empirical,oracle,robust,conformal,budget:0.5 \
   --rrd "$WORK/timeout.rrd" >/dev/null
 "$BIN/composim" paper --quick --quiet --out "$WORK/paper" >/dev/null
+for scene in diagonal:61 intersection:35 crosswalk:179; do
+  "$BIN/composim" trial --scene "${scene%%:*}" --rho 0.9 --index "${scene##*:}" \
+    --rrd "$WORK/scene_${scene%%:*}.rrd" --format json >"$WORK/scene_${scene%%:*}.json"
+done
 R=$WORK/paper/recordings
 
 cat >"$WORK/shoot.py" <<'PY'
@@ -79,12 +88,21 @@ def trial_steps(path: str) -> dict[str, int]:
     return {"start": 0, "collision": min(collisions, default=end // 2), "end": end}
 
 
+def scene_collision(name: str) -> int:
+    """The first collision's step in a scene trial (`composim trial --scene --format json`)."""
+    with open(f"{work}/scene_{name}.json") as f:
+        outcomes = [i["outcome"] for i in json.load(f)["interfaces"].values()]
+    return min(o["first_collision_step"] for o in outcomes if o["collided"])
+
+
 steps = trial_steps(f"{work}/trial.rrd")
 timeout = trial_steps(f"{work}/timeout.rrd")
 if which == "small":
     shots = [
         (f"{work}/trial.rrd", steps["collision"], f"{out}/trial_{size}.png"),
         (f"{work}/timeout.rrd", timeout["collision"], f"{out}/trial_timeout_{size}.png"),
+        (f"{work}/scene_crosswalk.rrd", scene_collision("crosswalk"),
+         f"{out}/scene_crosswalk_{size}.png"),
     ]
 else:
     shots = [
@@ -95,6 +113,9 @@ else:
         (f"{r}/closedloop.rrd", None, f"{out}/closedloop.png"),
         (f"{r}/openloop.rrd", None, f"{out}/openloop.png"),
         (f"{r}/sensitivity.rrd", None, f"{out}/sensitivity.png"),
+        (f"{work}/scene_diagonal.rrd", scene_collision("diagonal"), f"{out}/scene_diagonal.png"),
+        (f"{work}/scene_intersection.rrd", scene_collision("intersection"),
+         f"{out}/scene_intersection.png"),
     ]
 port = free_port()
 command = [rerun, "--bind", "127.0.0.1", "--port", str(port), "--window-size", size]

@@ -16,6 +16,12 @@ import numpy as np
 # scipy.special, not scipy.stats: the distribution functions without its import time
 from scipy.special import ndtr
 
+from estimators.composition import (
+    budget_sum_variance,
+    covariance_sum_variance,
+    independent_sum_variance,
+    worst_case_sum_variance,
+)
 from estimators.predictions import conformal_quantile
 from sim.audit.config import CONFIDENCE, TOLERANCE_PROBABILITY, AuditConfig
 from sim.audit.dependence import Dependence
@@ -50,40 +56,20 @@ def wilson_by_level(levels, inside: np.ndarray, n: int) -> dict:
 
 
 def _quad(a: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """a' C a over the last axis of a, for one symmetric k x k matrix C."""
-    k = a.shape[-1]
-    out = np.zeros(a.shape[:-1])
-    for i in range(k):
-        out = out + c[i, i] * a[..., i] * a[..., i]
-        for j in range(i + 1, k):
-            out = out + 2.0 * c[i, j] * a[..., i] * a[..., j]
-    return out
-
-
-def _quad_batched(a: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """a_s' C_b a_s for rows a (S, k) and matrices c (B, k, k): shape (B, S)."""
-    i, j = np.triu_indices(a.shape[1])
-    products = a[:, i] * a[:, j] * np.where(i == j, 1.0, 2.0)  # (S, m)
-    return c[:, i, j] @ products.T
+    """a' C a over the last axis of a: the truth, one C (k, k) or a batch (B, k, k)."""
+    return covariance_sum_variance(c, loadings=a)
 
 
 def interface_variances(a: np.ndarray, bounds: np.ndarray) -> dict[str, np.ndarray]:
     """Composed variances the marginal interfaces assign, from a = w * sigma (..., k).
 
     independence sum a_i^2, robust (sum |a_i|)^2, budget sum a_i^2 + 2 sum_{i<j} |a_i a_j|
-    RB_ij (`bounds` is the k x k matrix RB, its diagonal unused).
+    RB_ij (`bounds` is the k x k matrix RB, its diagonal unused): `estimators.composition`.
     """
-    k = a.shape[-1]
-    absolute = np.abs(a)
-    independence = np.sum(a * a, axis=-1)
-    cross = np.zeros(a.shape[:-1])
-    for i in range(k):
-        for j in range(i + 1, k):
-            cross = cross + 2.0 * bounds[i, j] * absolute[..., i] * absolute[..., j]
     return {
-        "independence": independence,
-        "robust": np.sum(absolute, axis=-1) ** 2,
-        "budget": independence + cross,
+        "independence": independent_sum_variance(a),
+        "robust": worst_case_sum_variance(a),
+        "budget": budget_sum_variance(a, bounds),
     }
 
 
@@ -198,7 +184,7 @@ def _bootstrap_coverages(data: ComposedErrors, h, sub, fitted, dep: Dependence) 
     cz_b, sd_b = dep.bootstrap.covariance, dep.bootstrap.sd
     d_b = np.where(fitted, sd_b, 1.0)  # (B, k)
     a_h = data.a[sub, h, :] if data.per_row else data.a[h][None, :]  # (S, k)
-    true_b = _quad_batched(a_h, cz_b)  # (B, S)
+    true_b = _quad(a_h, cz_b)  # (B, S)
     var_b = interface_variances(a_h[None, :, :] * d_b[:, None, :], dep.bounds)
     var_0 = interface_variances(a_h, dep.bounds)
     true_0 = _quad(a_h, data.covariance)

@@ -135,10 +135,10 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
         u, offset = physics.positions()
         some = None if idx.size == n else idx
         errors, estimates = [], []
+        speed_now = speed if some is None else speed[idx]
         for i in range(n_obs):
             e_pa, e_va = along[i].draw(k, some)
-            v = speed[idx, i] if some is not None else speed[:, i]
-            ea = (offset[:, i] + e_pa, v + e_va)
+            ea = (offset[:, i] + e_pa, speed_now[:, i] + e_va)
             if across[i] is None:
                 errors.append((e_pa, e_va, None, None))
                 estimates.append((*ea, None, None))
@@ -150,7 +150,7 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
         go = plan.go
         u_after, offset_after, hit, hit_swept = physics.move(go)
         stops += ~go
-        deciding = go & ~np.logical_and.reduce([o.committed for o in plan.obstacles])
+        deciding = go & ~plan.committed
         risk_sum[idx[deciding]] += plan.risk[deciding]
         decisions[idx[deciding]] += 1
         out.record_contact(k, idx, hit, hit_swept)

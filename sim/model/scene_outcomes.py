@@ -59,17 +59,17 @@ class SceneOutcomes:
 
     def record_contact(self, k: int, idx: np.ndarray, hit: np.ndarray, swept: np.ndarray):
         """Book step k's (n, N) contact flags of the running trials `idx`."""
-        any_hit = hit.any(axis=1)
-        if any_hit.any():
-            first = any_hit & ~self.collided[idx]
+        rows = np.flatnonzero(hit.any(axis=1))  # only the trials in contact are touched
+        if rows.size:
+            first = rows[~self.collided[idx[rows]]]
             self.first_collision_step[idx[first]] = k
             self.first_obstacle[idx[first]] = np.argmax(hit[first], axis=1)
-            self.collided[idx[any_hit]] = True
-            self.obstacle_collided[idx] |= hit
-        any_swept = swept.any(axis=1)
-        if any_swept.any():
-            self.swept_collided[idx[any_swept]] = True
-            self.obstacle_swept[idx] |= swept
+            self.collided[idx[rows]] = True
+            self.obstacle_collided[idx[rows]] |= hit[rows]
+        rows = np.flatnonzero(swept.any(axis=1))
+        if rows.size:
+            self.swept_collided[idx[rows]] = True
+            self.obstacle_swept[idx[rows]] |= swept[rows]
 
     def finish(self, trials: np.ndarray, steps: int, stop_steps: np.ndarray) -> None:
         """Trials `trials` reached the goal after `steps` steps."""
