@@ -305,7 +305,7 @@ def result_row(sweep: Sweep, point: GridPoint, record_parts: list[dict]) -> dict
             "rho": condition.rho,
             "interface": condition.interface,
             "alpha": condition.alpha,
-            **totals.statistics(point.config.scenario.dt),
+            **totals.statistics(point.config.dt),
         }
     else:
         ((result,),) = (r["rows"] for r in record_parts)
@@ -338,7 +338,7 @@ def trial_part(sweep: Sweep, task: Task, outcomes: TrialOutcomes):
         "interface": constant("interface", point.params["interface"]),
         "alpha": constant("alpha", point.params["alpha"]),
         "trial": pa.array(np.arange(task.first_trial, task.first_trial + n, dtype=np.int64)),
-        **outcomes.columns(point.config.scenario.dt),
+        **outcomes.columns(point.config.dt),
     }
     for key in sweep.varying:
         if key not in columns:

@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+from sim.model.scenefile import BUILTIN_SCENES_DIR as ROOT_SCENES
 from sim.model.scenefile import builtin_scene_names, load_scene
 
 SMALL = ("--trials", "200", "--rho=-0.9,0,0.9", "--interface", "all")
@@ -164,3 +165,34 @@ def test_out_dir_holds_obstacles_csv(cli, tmp_path):
             for key in ("obstacle_collisions", "obstacle_swept_collisions", "first_obstacle_hit"):
                 assert int(row[f"{key}_{i}"]) >= 0
         assert f"obstacle_collisions_{4}" not in row
+
+
+def test_a_sweep_over_scenes_gives_closedloops_rows(cli_here, tmp_path):
+    """A sweep's `scene` axis runs each scene as `closedloop --scene` does, its times at the
+    scene's own step (a file with dt = 0.1 s beside a built-in)."""
+    fine = tmp_path / "fine.toml"
+    text = (ROOT_SCENES / "two-lanes.toml").read_text(encoding="utf-8")
+    fine.write_text(text.replace('name = "two-lanes"', 'name = "fine"').replace(
+        "\ndt = 0.2", "\ndt = 0.1"), encoding="utf-8")  # fmt: skip
+    assert load_scene(str(fine)).robot.dt == 0.1
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(
+        'experiment = "closedloop"\n[params]\ntrials = 150\nrho = 0.9\ninterface = "oracle"\n'
+        f'[grid]\nscene = ["two-lanes", "{fine}"]\n',
+        encoding="utf-8",
+    )
+    status, out, err = cli_here(
+        "sweep", str(sweep), "--out", str(tmp_path / "s"), "--format", "csv"
+    )
+    assert status == 0, err
+    swept = list(csv.DictReader(io.StringIO(out)))
+    assert [r["scene"] for r in swept] == ["two-lanes", str(fine)]
+    for row in swept:
+        status, out, err = cli_here(
+            "closedloop", "--scene", row["scene"], "--trials", "150", "--rho", "0.9",
+            "--interface", "oracle", "--format", "csv",
+        )  # fmt: skip
+        assert status == 0, err
+        (alone,) = csv.DictReader(io.StringIO(out))
+        for key, value in alone.items():
+            assert row[key] == value, (row["scene"], key)
