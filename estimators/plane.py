@@ -35,9 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import integrate
-from scipy.special import ndtr
-from scipy.stats import chi2
+from scipy.special import gammaincinv, ndtr
 
 from estimators.predictions import GaussianPrediction
 
@@ -57,7 +55,8 @@ def ellipse_quantile(rank: int, level: float) -> float:
         raise ValueError(f"rank must be 0, 1 or 2, got {rank!r}")
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must lie in (0, 1), got {level!r}")
-    return 0.0 if rank == 0 else float(chi2.ppf(level, rank))
+    # scipy.stats.chi2.ppf's own formula (without scipy.stats' second of import time)
+    return 0.0 if rank == 0 else float(2.0 * gammaincinv(0.5 * rank, level))
 
 
 def lane_covariance(var_along, var_across) -> np.ndarray:
@@ -199,6 +198,8 @@ def ellipse_probability(var_interface, var_true, level: float) -> float:
     def inner(u: float) -> float:
         w = rc * np.sqrt(max(k - (u / ra) ** 2, 0.0))
         return np.exp(-0.5 * u * u) / np.sqrt(2.0 * np.pi) * (2.0 * ndtr(w) - 1.0)
+
+    from scipy import integrate  # its import costs a fifth of a second: only when used
 
     value, _ = integrate.quad(inner, 0.0, bound, epsabs=1e-13, epsrel=1e-11, limit=200)
     return float(min(max(2.0 * value, 0.0), 1.0))
