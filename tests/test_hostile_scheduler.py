@@ -140,10 +140,10 @@ PEERS = {
 
 
 @contextlib.contextmanager
-def peer(behave: Callable) -> Iterator[str]:
+def peer(behave: Callable, accept_s: float = HOLD_S) -> Iterator[str]:
     """A listener on 127.0.0.1 that treats each connection with `behave(conn, stop)`:
-    yields its address tcp://127.0.0.1:PORT; stops when the block ends, or HOLD_S after it
-    started, whichever is first."""
+    yields its address tcp://127.0.0.1:PORT; stops when the block ends, or `accept_s`
+    after it started, whichever is first."""
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen(8)
@@ -157,7 +157,7 @@ def peer(behave: Callable) -> Iterator[str]:
             behave(conn, stop)
 
     def serve():
-        deadline = time.monotonic() + HOLD_S
+        deadline = time.monotonic() + accept_s
         while not stop.is_set() and time.monotonic() < deadline:
             try:
                 conn, _ = listener.accept()
@@ -321,8 +321,10 @@ def test_tls_to_a_peer_that_is_not_tls_is_one_line(sweep_file, cli_here):
 
 
 def test_the_garbage_peer_in_a_real_process(sweep_file):
-    """The reported case, as a user runs it: 64 bytes of 0xff, one line and exit 2."""
-    with peer(sends(b"\xff" * 64)) as address:
+    """The reported case, as a user runs it: 64 bytes of 0xff, one line and exit 2. The
+    peer keeps accepting while the command starts (its imports take seconds on a loaded
+    machine), and stops when the command has ended."""
+    with peer(sends(b"\xff" * 64), accept_s=60.0) as address:
         proc = subprocess.run(
             [sys.executable, "-m", "sim.cli", "sweep", str(sweep_file), "--out", "out",
              "--executor", "dask", "--scheduler", address],
