@@ -119,17 +119,7 @@ class ClosedLoopConfig(p.ClosedLoopModel):
     def scene_model(self):
         """The `Scene` of `scene`, its step limit from the scenario's when set apart from
         the scene's default by --max-steps (None without a scene)."""
-        return p.scene_of(self._scene_values(), OPTIONS)
-
-    def _scene_values(self) -> dict:
-        return {
-            "scene": self.scene,
-            "rho": self.rho,
-            "marginals": self.marginals,
-            "dependence": self.dependence,
-            "max_steps": self.scenario.max_steps,
-            **{k: getattr(self, k) for k in p.SCENE_SETS},
-        }
+        return p.config_scene(self, OPTIONS, self.scenario.max_steps) if self.scene else None
 
 
 @dataclass(frozen=True)

@@ -414,8 +414,7 @@ class SceneOpenLoopConfig(OpenLoopConfig):
 
     def scene_model(self):
         """The `Scene` of `scene` (checked as the command line checks it)."""
-        values = {k: getattr(self, k) for k in ("scene", "rho", "marginals", "dependence")}
-        return p.scene_of(values | {k: getattr(self, k) for k in p.SCENE_SETS}, OPTIONS)
+        return p.config_scene(self, OPTIONS)
 
     def as_dict(self) -> dict:
         """The config as plain values, with the scene's whole description."""

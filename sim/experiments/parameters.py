@@ -228,3 +228,18 @@ def scene_of(values: dict, table) -> object | None:
                 except ValueError as exc:
                     raise UsageError(f"--rho: obstacle {i}: {exc}") from None
     return scene
+
+
+def config_scene(config, table, max_steps: int | None = None):
+    """The `Scene` of a config's `scene` (its rho, error law and the options a scene sets
+    for itself checked as the command line checks them; `max_steps` from --max-steps),
+    loaded once per config: the file is read on the first call only."""
+    scene = config.__dict__.get("_scene_model")
+    if scene is None:
+        keys = ("scene", "rho", "marginals", "dependence", *SCENE_SETS)
+        values = {k: getattr(config, k) for k in keys}
+        if max_steps is not None:
+            values["max_steps"] = max_steps
+        scene = scene_of(values, table)
+        object.__setattr__(config, "_scene_model", scene)  # a cache, not a field
+    return scene

@@ -60,15 +60,7 @@ class SceneTrialConfig(TrialConfig):
 
     def scene_model(self) -> Scene:
         """The `Scene`, its step limit from --max-steps when that is not the default."""
-        values = {
-            "scene": self.scene,
-            "rho": self.rho,
-            "marginals": self.marginals,
-            "dependence": self.dependence,
-            "max_steps": self.max_steps,
-            **{k: getattr(self, k) for k in p.SCENE_SETS},
-        }
-        return p.scene_of(values, OPTIONS)
+        return p.config_scene(self, OPTIONS, self.max_steps)
 
     def as_dict(self) -> dict:
         """The config as plain values, the scene's whole description under `scene_model`."""

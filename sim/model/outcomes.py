@@ -9,8 +9,31 @@ import numpy as np
 NO_COLLISION = -1  # first_collision_step of a trial that never collided
 
 
+class PerTrialArrays:
+    """Outcomes held as arrays over the trials, one per dataclass field (the first field's
+    length is the number of trials): subsets, concatenation and equality, field by field."""
+
+    def __len__(self) -> int:
+        return int(getattr(self, fields(self)[0].name).shape[0])
+
+    def take(self, index):
+        """The outcomes of a subset of trials."""
+        return type(self)(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @classmethod
+    def concatenate(cls, parts: list):
+        return cls(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
+        )
+
+    def equals(self, other) -> bool:
+        return all(
+            np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self)
+        )
+
+
 @dataclass(frozen=True)
-class TrialOutcomes:
+class TrialOutcomes(PerTrialArrays):
     """Outcomes of a set of trials under one condition (arrays of equal length).
 
     Attributes:
@@ -39,20 +62,6 @@ class TrialOutcomes:
             k: self.completion_time_s(dt) if k == "completion_time_s" else getattr(self, k)
             for k in OUTCOME_COLUMNS
         }
-
-    def __len__(self) -> int:
-        return int(self.collided.shape[0])
-
-    def take(self, index) -> TrialOutcomes:
-        """The outcomes of a subset of trials."""
-        return TrialOutcomes(**{k: getattr(self, k)[index] for k in FIELDS})
-
-    @staticmethod
-    def concatenate(parts: list[TrialOutcomes]) -> TrialOutcomes:
-        return TrialOutcomes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in FIELDS})
-
-    def equals(self, other: TrialOutcomes) -> bool:
-        return all(np.array_equal(getattr(self, k), getattr(other, k)) for k in FIELDS)
 
 
 FIELDS = tuple(f.name for f in fields(TrialOutcomes))

@@ -7,13 +7,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sim.model.outcomes import NO_COLLISION, TrialOutcomes
+from sim.model.outcomes import NO_COLLISION, PerTrialArrays, TrialOutcomes
 
 NO_OBSTACLE = -1  # first_obstacle of a trial that never collided
 
 
 @dataclass(frozen=True)
-class SceneOutcomes:
+class SceneOutcomes(PerTrialArrays):
     """Outcomes of a set of scene trials under one condition (arrays over the trials).
 
     Attributes:
@@ -87,21 +87,6 @@ class SceneOutcomes:
             self.steps,
             self.timed_out,
         )
-
-    def __len__(self) -> int:
-        return int(self.collided.shape[0])
-
-    def take(self, index) -> SceneOutcomes:
-        return SceneOutcomes(**{k: getattr(self, k)[index] for k in SCENE_FIELDS})
-
-    @staticmethod
-    def concatenate(parts: list[SceneOutcomes]) -> SceneOutcomes:
-        return SceneOutcomes(
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in SCENE_FIELDS}
-        )
-
-    def equals(self, other: SceneOutcomes) -> bool:
-        return all(np.array_equal(getattr(self, k), getattr(other, k)) for k in SCENE_FIELDS)
 
 
 SCENE_FIELDS = tuple(f.name for f in fields(SceneOutcomes))

@@ -22,7 +22,7 @@ import rerun.blueprint as rrb
 
 from sim.model.scene import in_route_frame
 from viz.recordings.rerun_io import entity_name
-from viz.recordings.trial_layout import _bounds, _log_view
+from viz.recordings.trial_layout import key_tabs, spatial_view
 from viz.recordings.trial_scene import (
     CHART_AXIS_PX,
     LANE_BAR_PX,
@@ -142,24 +142,9 @@ def world_title(replay, outcomes: dict) -> str:
 
 def scene_blueprint(replay, view: SceneView, outcomes: dict) -> rrb.Blueprint:
     """The default layout (see the module docstring)."""
-    world = rrb.Spatial2DView(
-        origin="/",
-        contents=["/world/**"],
-        name=world_title(replay, outcomes),
-        visual_bounds=_bounds(view.world_x, view.world_y),
-    )
-    decisions = rrb.Spatial2DView(
-        origin="/",
-        contents=["/decisions/**"],
-        name="decisions per step",
-        visual_bounds=_bounds(view.chart_x, view.chart_y),
-    )
-    keys = rrb.Tabs(
-        rrb.TextDocumentView(origin="/key", name="key"),
-        rrb.TextDocumentView(origin="/key_plots", name="plots"),
-        _log_view(),
-        active_tab=0,
-    )
+    world = spatial_view("world", world_title(replay, outcomes), view.world_x, view.world_y)
+    decisions = spatial_view("decisions", "decisions per step", view.chart_x, view.chart_y)
+    keys = key_tabs()
     values = rrb.TextDocumentView(origin="/values", name="this step")
     top = rrb.Horizontal(world, keys, column_shares=[WORLD_SHARE, 1.0 - WORLD_SHARE])
     rest = 1.0 - VALUES_SHARE - RISK_SHARE

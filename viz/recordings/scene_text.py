@@ -18,6 +18,7 @@ from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, color_word, 
 from viz.recordings.rerun_io import entity_name, step_index
 from viz.recordings.trial_decisions import _segments, lane_geometry, run_states
 from viz.recordings.trial_scene import LANE_LABEL_PX, RISK_FLOOR
+from viz.recordings.trial_values import log_decisions
 
 
 def q_text(q: float) -> str:
@@ -37,7 +38,7 @@ def log_scene_text(log, replay, view, outcomes: dict) -> None:
         indexes=step_index(steps, t),
         columns=rr.TextDocument.columns(text=texts, media_type=["text/markdown"] * len(texts)),
     )
-    _log_decision_log(log, replay)
+    log_decisions(log, replay, decision_line, replay.dt)
     for name, run in replay.runs.items():
         end = len(run.steps)
         o = outcomes[name]
@@ -115,20 +116,6 @@ def decision_line(name: str, s, alpha: float) -> tuple[str, str]:
         text = text + f"; hits obstacle {s.hit[0] + 1} after its move"
         level = "ERROR"
     return text, level
-
-
-def _log_decision_log(log, replay) -> None:
-    rows = []
-    for order, (name, run) in enumerate(replay.runs.items()):
-        for s in run.steps:
-            rows.append((s.step, order, *decision_line(name, s, replay.alpha)))
-    rows.sort(key=lambda row: (row[0], row[1]))
-    steps = np.array([row[0] for row in rows], dtype=np.int64)
-    log.send_columns(
-        "log",
-        indexes=step_index(steps, np.round(steps * replay.dt, 9)),
-        columns=rr.TextLog.columns(text=[row[2] for row in rows], level=[row[3] for row in rows]),
-    )
 
 
 def lane_summary(o: dict, steps: int) -> str:

@@ -44,7 +44,7 @@ import rerun as rr
 from estimators.plane import ellipse_points
 from viz.recordings import marks
 from viz.recordings import world_marks as wm
-from viz.recordings.palette import ALPHA, COLLISION, ESTIMATE, TRUTH, interface_color, packed
+from viz.recordings.palette import ALPHA, COLLISION, TRUTH, interface_color, packed
 from viz.recordings.rerun_io import (
     application_id_of,
     content_id,
@@ -175,24 +175,14 @@ def _log_obstacle(log, replay, view: SceneView, longest, i: int) -> None:
     )
     estimate = to_view(replay, [o.estimate for o in obs])
     velocity = to_view(replay, [o.estimate_velocity for o in obs]) - to_view(replay, [0.0, 0.0])
-    log.send_columns(
+    wm.log_estimate(
+        log,
         f"{e}/estimate",
-        indexes=step_index(steps[:n], t[:n]),
-        columns=[
-            *rr.Points2D.columns(
-                positions=estimate,
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 0.05, np.float32),
-                draw_order=np.full(n, 5.0, np.float32),
-            ),
-            *rr.Arrows2D.columns(
-                origins=estimate,
-                vectors=velocity,
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 0.016, np.float32),
-                draw_order=np.full(n, 5.0, np.float32),
-            ),
-        ],
+        step_index(steps[:n], t[:n]),
+        estimate,
+        velocity,
+        radius=0.05,
+        arrow=0.016,
     )
 
 
@@ -227,10 +217,11 @@ def _log_interface(log, replay, view, name: str, run, outcome: dict, k: int) -> 
     for i in range(replay.scene.n_obstacles):
         _log_prediction(log, replay, f"world/{e}/prediction/{i + 1}", run, i, index, color, k)
         tested = np.array([not s.obstacles[i].committed for s in run.steps])
-        _log_risk(
+        wm.log_risk(
             log, f"risk/{e}/{i + 1}", steps[:n][tested], t[:n][tested],
             [s.obstacles[i].risk for s in run.steps if not s.obstacles[i].committed],
-            replay.alpha, color, f"{name}: q{i + 1}", MARKERS[i % len(MARKERS)], 3.0,
+            replay.alpha, floor=RISK_FLOOR, color=color, name=f"{name}: q{i + 1}",
+            marker=MARKERS[i % len(MARKERS)],
         )  # fmt: skip
     log.send_columns(  # the run is over: its predictions go
         f"world/{e}/prediction",
@@ -238,10 +229,10 @@ def _log_interface(log, replay, view, name: str, run, outcome: dict, k: int) -> 
         columns=rr.Clear.columns(is_recursive=[True]),
     )
     tested = np.array([not s.committed for s in run.steps])
-    _log_risk(
+    wm.log_risk(
         log, f"risk/{e}", steps[:n][tested], t[:n][tested],
-        [s.risk for s in run.steps if not s.committed], replay.alpha, color,
-        f"{name}: combined risk", "circle", 5.0,
+        [s.risk for s in run.steps if not s.committed], replay.alpha, floor=RISK_FLOOR,
+        color=color, name=f"{name}: combined risk", marker="circle", size=5.0,
     )  # fmt: skip
     log.send_columns(
         f"decision/{e}",
@@ -299,26 +290,6 @@ def _log_prediction(log, replay, entity: str, run, i: int, index, color, k: int)
             *rr.Points2D.columns(
                 radii=np.full(n, 0.045, np.float32),
                 draw_order=np.full(n, 3.05 + 0.1 * k, np.float32),
-            ),
-        ],
-    )
-
-
-def _log_risk(log, entity, steps, t, q, alpha, color, name, marker, size) -> None:
-    """log10(q / alpha) as points on the given rows (none once committed)."""
-    n = len(steps)
-    if not n:
-        return
-    log.send_columns(
-        entity,
-        indexes=step_index(steps, t),
-        columns=[
-            *rr.Scalars.columns(scalars=wm.risk_ratio(q, alpha, RISK_FLOOR)),
-            *rr.SeriesPoints.columns(
-                colors=packed(color, n),
-                names=[name] * n,
-                markers=[marker] * n,
-                marker_sizes=np.full(n, size, np.float32),
             ),
         ],
     )

@@ -53,7 +53,6 @@ from viz.recordings import world_marks as wm
 from viz.recordings.palette import (
     ALPHA,
     COLLISION,
-    ESTIMATE,
     TRUTH,
     interface_color,
     packed,
@@ -264,31 +263,12 @@ def _log_obstacle(log, replay, longest) -> None:
     )
     y_hat, v_hat = longest.column("y_hat"), longest.column("v_hat")
     estimate = np.column_stack([zeros[:n], y_hat])
-    log.send_columns(
-        "world/obstacle/estimate",
-        indexes=step_index(steps[:n], t[:n]),
-        columns=[
-            *rr.Points2D.columns(
-                positions=estimate,
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 0.06, np.float32),
-                draw_order=np.full(n, 5.0, np.float32),
-            ),
-            *rr.Arrows2D.columns(
-                origins=estimate,
-                vectors=np.column_stack([zeros[:n], v_hat]),
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 0.02, np.float32),
-                draw_order=np.full(n, 5.0, np.float32),
-            ),
-            *rr.AnyValues.columns(
-                y_hat_m=y_hat,
-                v_hat_mps=v_hat,
-                e_p_m=longest.column("e_p"),
-                e_v_mps=longest.column("e_v"),
-            ),
-        ],
-    )
+    wm.log_estimate(
+        log, "world/obstacle/estimate", step_index(steps[:n], t[:n]), estimate,
+        np.column_stack([zeros[:n], v_hat]), radius=0.06, arrow=0.02,
+        values={"y_hat_m": y_hat, "v_hat_mps": v_hat, "e_p_m": longest.column("e_p"),
+                "e_v_mps": longest.column("e_v")},
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- per interface

@@ -63,33 +63,30 @@ def world_title(replay, outcomes: dict) -> str:
     return f"{head}: " + "; ".join(parts)
 
 
-def trial_blueprint(replay, scene: TrialScene, outcomes: dict) -> rrb.Blueprint:
-    """The default layout (see the module docstring); `outcomes` as `composim trial` writes."""
-    longest = max(len(run.steps) for run in replay.runs.values())
-    world = rrb.Spatial2DView(
-        origin="/",
-        contents=["/world/**"],
-        name=world_title(replay, outcomes),
-        visual_bounds=_bounds(scene.world_x, scene.world_y),
+def spatial_view(entities: str, name: str, x, y) -> rrb.Spatial2DView:
+    """A 2D view of `/entities/**`, titled `name`, showing x and y (min, max) [m]."""
+    return rrb.Spatial2DView(
+        origin="/", contents=[f"/{entities}/**"], name=name, visual_bounds=_bounds(x, y)
     )
-    errors = rrb.Spatial2DView(
-        origin="/",
-        contents=["/errors/**"],
-        name="errors (e_p, e_v), 95%",
-        visual_bounds=_bounds(scene.errors_x, scene.errors_y),
-    )
-    decisions = rrb.Spatial2DView(
-        origin="/",
-        contents=["/decisions/**"],
-        name="decisions per step",
-        visual_bounds=_bounds(scene.chart_x, scene.chart_y),
-    )
-    keys = rrb.Tabs(
+
+
+def key_tabs() -> rrb.Tabs:
+    """The key, the plots' key and the decision log, as tabs (the key first)."""
+    return rrb.Tabs(
         rrb.TextDocumentView(origin="/key", name="key"),
         rrb.TextDocumentView(origin="/key_plots", name="plots"),
         _log_view(),
         active_tab=0,
     )
+
+
+def trial_blueprint(replay, scene: TrialScene, outcomes: dict) -> rrb.Blueprint:
+    """The default layout (see the module docstring); `outcomes` as `composim trial` writes."""
+    longest = max(len(run.steps) for run in replay.runs.values())
+    world = spatial_view("world", world_title(replay, outcomes), scene.world_x, scene.world_y)
+    errors = spatial_view("errors", "errors (e_p, e_v), 95%", scene.errors_x, scene.errors_y)
+    decisions = spatial_view("decisions", "decisions per step", scene.chart_x, scene.chart_y)
+    keys = key_tabs()
     values = rrb.TextDocumentView(origin="/values", name="this step")
     rest = 1.0 - WORLD_SHARE - ERRORS_SHARE
     top = rrb.Horizontal(world, errors, keys, column_shares=[WORLD_SHARE, ERRORS_SHARE, rest])

@@ -81,14 +81,20 @@ def decision_line(name: str, s, alpha: float) -> tuple[str, str]:
 
 def log_decision_log(log, replay, outcomes: dict) -> None:
     """`log`: every decision, step by step, each step in the worlds' order."""
+    log_decisions(log, replay, decision_line, replay.scenario.dt)
+
+
+def log_decisions(log, replay, line, dt: float) -> None:
+    """`log`: `line(name, step record, alpha)` -> (text, level) of every interface's every
+    step, step by step, each step in the worlds' order (crossing and scene trials)."""
     rows = []
     for order, (name, run) in enumerate(replay.runs.items()):
         for s in run.steps:
-            rows.append((s.step, order, *decision_line(name, s, replay.alpha)))
+            rows.append((s.step, order, *line(name, s, replay.alpha)))
     rows.sort(key=lambda row: (row[0], row[1]))
     steps = np.array([row[0] for row in rows], dtype=np.int64)
     log.send_columns(
         "log",
-        indexes=step_index(steps, np.round(steps * replay.scenario.dt, 9)),
+        indexes=step_index(steps, np.round(steps * dt, 9)),
         columns=rr.TextLog.columns(text=[row[2] for row in rows], level=[row[3] for row in rows]),
     )

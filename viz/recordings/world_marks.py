@@ -25,7 +25,7 @@ import numpy as np
 import rerun as rr
 
 from viz.recordings import marks
-from viz.recordings.palette import COLLISION, STATE_COLORS, packed, rgba32
+from viz.recordings.palette import COLLISION, ESTIMATE, STATE_COLORS, packed, rgba32
 from viz.recordings.rerun_io import step_index
 
 MAX_DRAWN_HALF = 100.0  # a band this wide is drawn cut [m]
@@ -238,11 +238,16 @@ def risk_ratio(q, alpha: float, floor: float) -> np.ndarray:
         return np.maximum(np.log10(np.maximum(q, 0.0) / alpha), floor)
 
 
-def log_risk(log, entity: str, steps, t, q, alpha: float, *, floor: float, color, name: str):
-    """log10(q / alpha) as points on the given rows (a run's steps that tested q)."""
+def log_risk(
+    log, entity: str, steps, t, q, alpha: float, *, floor: float, color, name: str,
+    marker: str | None = None, size: float = 3.0,
+):  # fmt: skip
+    """log10(q / alpha) as points on the given rows (a run's steps that tested q), in the
+    viewer's default marker or `marker`."""
     n = len(steps)
     if not n:
         return
+    shape = {} if marker is None else {"markers": [marker] * n}
     log.send_columns(
         entity,
         indexes=step_index(steps, t),
@@ -251,8 +256,36 @@ def log_risk(log, entity: str, steps, t, q, alpha: float, *, floor: float, color
             *rr.SeriesPoints.columns(
                 colors=packed(color, n),
                 names=[name] * n,
-                marker_sizes=np.full(n, 3.0, np.float32),
+                **shape,
+                marker_sizes=np.full(n, size, np.float32),
             ),
+        ],
+    )
+
+
+def log_estimate(log, entity: str, index, positions, velocities, *, radius: float, arrow: float,
+                 values: dict | None = None):  # fmt: skip
+    """An obstacle's published estimate: a dot at its position and its velocity as an arrow
+    (1 s long), step by step; `values` are shown beside it in the selection panel."""
+    n = len(positions)
+    log.send_columns(
+        entity,
+        indexes=index,
+        columns=[
+            *rr.Points2D.columns(
+                positions=positions,
+                colors=packed(ESTIMATE, n),
+                radii=np.full(n, radius, np.float32),
+                draw_order=np.full(n, 5.0, np.float32),
+            ),
+            *rr.Arrows2D.columns(
+                origins=positions,
+                vectors=velocities,
+                colors=packed(ESTIMATE, n),
+                radii=np.full(n, arrow, np.float32),
+                draw_order=np.full(n, 5.0, np.float32),
+            ),
+            *(rr.AnyValues.columns(**values) if values else ()),
         ],
     )
 
