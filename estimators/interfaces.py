@@ -34,11 +34,17 @@ class Evidence:
     Attributes:
         rho: The true error correlation (only the oracle reads it).
         calibration_errors: Array (n_cal, 2) of synchronised (e_p, e_v) calibration errors
-            drawn separately from any test data (only the empirical interface reads it).
+            drawn separately from any test data (the empirical and conformal interfaces).
+        filter_covariance: The 2x2 covariance a tracking filter publishes beside its
+            estimates (only the tracker interface reads it).
+        motion_normals: (n_cal,) standard normals that give each calibration error its
+            share of a future motion term (the conformal interface, where one is added).
     """
 
     rho: float | None = None
     calibration_errors: np.ndarray | None = None
+    filter_covariance: np.ndarray | None = None
+    motion_normals: np.ndarray | None = None
 
 
 class Interface(ABC):
@@ -51,6 +57,8 @@ class Interface(ABC):
     kind: ClassVar[str]
     takes_parameter: ClassVar[bool] = False
     needs: ClassVar[frozenset[str]] = frozenset()
+    optional: ClassVar[frozenset[str]] = frozenset()  # evidence used when there is some
+    in_all: ClassVar[bool] = True  # part of the word `all` (False: needs a tracking filter)
 
     def __init__(self, reports: MarginalReport) -> None:
         self.reports = reports
@@ -69,11 +77,19 @@ class Interface(ABC):
         """The 2x2 (e_p, e_v) covariance the interface implicitly assumes at horizon h."""
 
     def predict(
-        self, p_hat: np.ndarray, v_hat: np.ndarray, horizon: np.ndarray | float
+        self, p_hat: np.ndarray, v_hat: np.ndarray, horizon: np.ndarray | float, motion=None
     ) -> GaussianPrediction:
-        """Predictive law of the position after horizon h: N(p_hat + h v_hat, s_I(h)^2)."""
+        """Predictive law of the position after horizon h: N(p_hat + h v_hat, s_I(h)^2).
+
+        Args:
+            motion: None, or a function h -> the variance that the truth's own motion adds
+                by horizon h (independent of the estimation errors; SPEC section 11).
+        """
         h = np.asarray(horizon, dtype=float)
-        return GaussianPrediction(mean=p_hat + h * v_hat, variance=self.composed_variance(h))
+        variance = self.composed_variance(h)
+        if motion is not None:
+            variance = variance + motion(h)
+        return GaussianPrediction(mean=p_hat + h * v_hat, variance=variance)
 
     def __repr__(self) -> str:
         return f"<interface {self.name}>"
@@ -208,23 +224,37 @@ class Conformal(Interface):
 
     kind = "conformal"
     needs = frozenset({"calibration_errors"})
+    optional = frozenset({"motion_normals"})
 
-    def __init__(self, reports: MarginalReport, calibration_errors: np.ndarray) -> None:
+    def __init__(
+        self,
+        reports: MarginalReport,
+        calibration_errors: np.ndarray,
+        motion_normals: np.ndarray | None = None,
+    ) -> None:
         super().__init__(reports)
         errors = np.asarray(calibration_errors, dtype=float)
         if errors.ndim != 2 or errors.shape[1] != 2 or errors.shape[0] < 3:
             raise ValueError("conformal needs an (n_cal, 2) calibration set with n_cal >= 3")
         self.calibration_errors = errors
-        self._sorted: dict[float, np.ndarray] = {}
+        self.motion_normals = motion_normals
+        self._sorted: dict[tuple[float, float], np.ndarray] = {}
 
-    def composed_errors(self, horizon: float) -> np.ndarray:
-        """Sorted composed calibration errors e_p + h e_v at horizon h [m] (cached per h)."""
-        h = float(horizon)
-        cached = self._sorted.get(h)
+    def composed_errors(self, horizon: float, motion_variance: float = 0.0) -> np.ndarray:
+        """Sorted composed calibration errors e_p + h e_v at horizon h [m] (cached per h),
+        each with its share sqrt(m) z of a future motion term of variance m (z its
+        `motion_normals`) when m > 0."""
+        h, m = float(horizon), float(motion_variance)
+        cached = self._sorted.get((h, m))
         if cached is None:
             e = self.calibration_errors
-            cached = np.sort(e[:, 0] + h * e[:, 1])
-            self._sorted[h] = cached
+            composed = e[:, 0] + h * e[:, 1]
+            if m > 0.0:
+                if self.motion_normals is None:
+                    raise ValueError("conformal needs motion normals to add a motion term")
+                composed = composed + np.sqrt(m) * self.motion_normals
+            cached = np.sort(composed)
+            self._sorted[(h, m)] = cached
         return cached
 
     def composed_variance(self, horizon):
@@ -238,12 +268,45 @@ class Conformal(Interface):
     def assumed_covariance(self, horizon):
         return np.cov(self.calibration_errors, rowvar=False, ddof=0)
 
-    def predict(self, p_hat, v_hat, horizon) -> EmpiricalPrediction:
+    def predict(self, p_hat, v_hat, horizon, motion=None) -> EmpiricalPrediction:
         h = np.asarray(horizon, dtype=float)
         mean = p_hat + h * v_hat
+        errors = self.composed_errors
+        if motion is not None:
+
+            def errors(x: float) -> np.ndarray:
+                return self.composed_errors(x, float(motion(np.float64(x))))
+
         if h.ndim == 0:
-            return EmpiricalPrediction(mean=mean, errors=self.composed_errors(float(h)))
-        return EmpiricalPrediction(mean=mean, errors=self.composed_errors, horizon=h)
+            return EmpiricalPrediction(mean=mean, errors=errors(float(h)))
+        return EmpiricalPrediction(mean=mean, errors=errors, horizon=h)
+
+
+@register
+class Tracker(Interface):
+    """A tracking filter's own covariance P: s^2 = P_pp + h^2 P_vv + 2 h P_pv.
+
+    What a Kalman tracker could publish beside its estimates. It is the true joint law
+    when the filter's model is the truth's, and differs from it (and from the oracle) when
+    the filter is mismatched.
+    """
+
+    kind = "tracker"
+    needs = frozenset({"filter_covariance"})
+    in_all = False
+
+    def __init__(self, reports: MarginalReport, filter_covariance: np.ndarray) -> None:
+        super().__init__(reports)
+        p = np.asarray(filter_covariance, dtype=float)
+        if p.shape != (2, 2) or not np.all(np.isfinite(p)):
+            raise ValueError("tracker needs a finite 2x2 filter covariance")
+        self.covariance = p
+
+    def composed_variance(self, horizon):
+        return covariance_sum_variance(self.covariance, horizon)
+
+    def assumed_covariance(self, horizon):
+        return self.covariance.copy()
 
 
 PAPER_INTERFACES: tuple[str, ...] = ("independence", "empirical", "oracle", "robust")
@@ -304,6 +367,9 @@ def make_interface(name: str, reports: MarginalReport, evidence: Evidence) -> In
         if value is None:
             raise ValueError(f"interface '{kind}' needs evidence '{field}'")
         kwargs[field] = value
+    for field in sorted(cls.optional):
+        if getattr(evidence, field) is not None:
+            kwargs[field] = getattr(evidence, field)
     if cls.takes_parameter:
         return cls(reports, param)
     return cls(reports, **kwargs)

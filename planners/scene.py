@@ -94,6 +94,7 @@ class ScenePlanner:
         interfaces: Sequence[tuple[Interface, Interface | None]],
         u: np.ndarray,
         estimates: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]],
+        motions: Sequence[tuple] | None = None,
     ) -> ScenePlan:
         """One decision per trial from this step's estimates.
 
@@ -102,19 +103,25 @@ class ScenePlanner:
             u: The robot's route coordinate [m].
             estimates: Per obstacle, (along offset, along velocity, across offset, across
                 velocity) as published (across None: exact) [m, m/s].
+            motions: Per obstacle, (along, across) functions h -> the variance the truth's
+                own motion adds by horizon h (None: constant velocity), or None for all.
         """
         u = np.asarray(u, dtype=float)
         plans, open_risks = [], []
         committed_all = np.ones(u.shape, dtype=bool)
-        for c, (along, across), (pa, va, pc, vc) in zip(
-            self.crossings, interfaces, estimates, strict=True
+        if motions is None:
+            motions = ((None, None),) * len(self.crossings)
+        for c, (along, across), (pa, va, pc, vc), (m_a, m_c) in zip(
+            self.crossings, interfaces, estimates, motions, strict=True
         ):
             tau = np.maximum(0.0, c - u) / self.speed
-            law_a = along.predict(pa, va, tau)
+            law_a = along.predict(pa, va, tau) if m_a is None else along.predict(pa, va, tau, m_a)
             risk = law_a.probability_within(self.radius)
             law_c = None
             if across is not None:
-                law_c = across.predict(pc, vc, tau)
+                law_c = (
+                    across.predict(pc, vc, tau) if m_c is None else across.predict(pc, vc, tau, m_c)
+                )
                 risk = risk * law_c.probability_within(self.radius)
             committed = u > c + self.commit
             committed_all &= committed

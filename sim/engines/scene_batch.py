@@ -15,14 +15,22 @@ from __future__ import annotations
 import numpy as np
 
 from sim.engines.scene_step import SceneRule, run_scene_trials
-from sim.model.collision import may_overlap_in_step, swept_overlap
+from sim.model.collision import (
+    may_overlap_in_step,
+    may_overlap_in_step_quadratic,
+    swept_overlap,
+    swept_overlap_quadratic,
+)
 from sim.model.scene import (
     Scene,
     crossing_point,
     in_route_frame,
     lane_direction,
+    lane_normal,
     lane_offset,
+    lane_velocity,
     route_coordinate,
+    step_curvature,
 )
 from sim.model.scene_draws import SceneDraws
 from sim.model.scene_outcomes import SceneOutcomes
@@ -67,11 +75,23 @@ class SceneArrayPhysics:
     def positions(self):
         return self._positions
 
-    def move(self, go):
+    def across_offsets(self, obstacles):
+        return {
+            i: lane_offset(self.ox[:, i], self.oy[:, i], self.points[i], lane_normal(self.lanes[i]))
+            for i in obstacles
+        }
+
+    def move(self, go, moving=None):
         rx, ry = np.where(go, self.rx + self.robot_step[0], self.rx), self.ry
         if self.robot_step[1] != 0.0:
             ry = np.where(go, self.ry + self.robot_step[1], self.ry)
         ox, oy = self.ox + self.ox_step, self.oy + self.oy_step
+        bends = {}
+        for i, (v, a) in (moving or {}).items():  # accelerating: their own step this time
+            vx, vy = lane_velocity(v[0], v[1], self.lanes[i])
+            ox[:, i] = self.ox[:, i] + vx * self.dt
+            oy[:, i] = self.oy[:, i] + vy * self.dt
+            bends[i] = step_curvature(a[0], a[1], self.lanes[i], self.d, self.dt)
         hit = np.zeros(ox.shape, dtype=bool)
         swept = np.zeros(ox.shape, dtype=bool)
         relative = []
@@ -80,6 +100,15 @@ class SceneArrayPhysics:
             relative.append((x1, y1))
             hit[:, i] = (np.abs(x1) <= w) & (np.abs(y1) <= w)
             x0, y0 = self._relative[i]  # at the step's start: the last step's end
+            if i in bends:
+                bx, by = bends[i]
+                near = may_overlap_in_step_quadratic(x1, y1, x1 - x0, y1 - y0, bx, by, w)
+                if near.any():
+                    j = np.flatnonzero(near)
+                    swept[j, i] = swept_overlap_quadratic(
+                        x0[j], x1[j], y0[j], y1[j], bx[j], by[j], w
+                    )
+                continue
             near = may_overlap_in_step(x1, y1, x1 - x0, y1 - y0, w)
             if near.any():
                 j = np.flatnonzero(near)

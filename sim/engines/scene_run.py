@@ -10,12 +10,21 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
+from estimators import Evidence, MarginalReport, make_interface
 from estimators.laws import TemporalDependence, make_error_law
+from estimators.pipelines import (
+    AxisSchedule,
+    difference_schedule,
+    injected_schedule,
+    kalman_schedule,
+)
 from planners.scene import ScenePlanner
 from sim.engines.scene_batch import run_scene_chunk
 from sim.engines.scene_step import AxisModel, SceneRule
-from sim.model.deployment import Condition, deploy_interface
-from sim.model.randomness import TRIAL_BLOCK
+from sim.model.deployment import Condition, calibration_errors, deploy_interface
+from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scene import AXES, Scene
 from sim.model.scene_draws import SceneDraws
 from sim.model.scene_outcomes import SceneOutcomes
@@ -66,17 +75,26 @@ def scene_rule(
     """The step rule of one condition on a scene: every axis's law and interface, the planner.
 
     Obstacle i's axis a is calibrated on its own stream (`calibration_normals`, key (i, a));
-    obstacle 1's along-lane axis on section 4's, so that `crossing` is section 4.
+    obstacle 1's along-lane axis on section 4's, so that `crossing` is section 4. An axis
+    of section 11 (a pipeline, regimes or a common error) is `pipeline_axis`'s.
+
+    Raises:
+        ValueError: an interface that the scene's pipelines cannot serve (tracker without
+            a Kalman filter).
     """
     axes = []
     for i in range(scene.n_obstacles):
         pair = []
         for a in range(len(AXES)):
-            law = axis_law(scene, i, a, condition.rho, model)
-            if law is None:
+            o = scene.obstacles[i]
+            if o.exact(a):
                 pair.append(None)
                 continue
             key = () if (i, a) == (0, 0) else (i, a)
+            if o.pipeline != "injected" or o.regimes or scene.common is not None:
+                pair.append(pipeline_axis(condition, scene, i, a, model, key))
+                continue
+            law = axis_law(scene, i, a, condition.rho, model)
             interface = deploy_interface(condition.interface, law, model.seed, model.n_cal, key)
             pair.append(AxisModel(law, interface))
         axes.append(tuple(pair))
@@ -89,7 +107,119 @@ def scene_rule(
         crossings=tuple(scene.crossing(i) for i in range(scene.n_obstacles)),
         combine=combine,
     )
-    return SceneRule(tuple(axes), planner, TemporalDependence(model.temporal_phi))
+    return SceneRule(
+        tuple(axes), planner, TemporalDependence(model.temporal_phi), scene.common, robot.dt
+    )
+
+
+def axis_schedule(scene: Scene, i: int, axis: int, rho: float) -> AxisSchedule:
+    """Obstacle i's axis `axis` step by step: its reports, true law and filter (SPEC 11)."""
+    o, steps, dt = scene.obstacles[i], scene.robot.max_steps, scene.robot.dt
+    values = [o.values_at(k) for k in range(steps)]
+    regime = np.array([v.regime for v in values])
+    sc = 0.0 if scene.common is None else scene.common.sigma
+    phi = 0.0 if scene.common is None else scene.common.phi
+    if o.pipeline == "injected":
+        rhos = [rho if v.rho is None else v.rho[axis] for v in values]
+        return injected_schedule(
+            np.array([v.sigma_p[axis] for v in values]),
+            np.array([v.sigma_v[axis] for v in values]),
+            np.array(rhos), regime, sc,
+        )  # fmt: skip
+    sigma_z = np.array([v.sigma_z[axis] for v in values])
+    if o.pipeline == "difference":
+        return difference_schedule(dt, o.window, sigma_z, regime, sc, phi)
+    q = np.array([v.q[axis] for v in values])
+    q_true = np.array([v.q_true[axis] for v in values])
+    return kalman_schedule(dt, sigma_z, q, q_true, regime)
+
+
+def pipeline_axis(
+    condition: Condition, scene: Scene, i: int, axis: int, model: SceneModel, key
+) -> AxisModel:
+    """The `AxisModel` of a section 11 axis: its schedule and an interface per step.
+
+    The reports at step k are the exact standard deviations of the axis's errors there
+    (`axis_schedule`); the oracle is told the step's true correlation, the tracker the
+    filter's own covariance; empirical and conformal are calibrated on n_cal independent
+    draws of the stationary error law of the step's regime (their own stream per regime:
+    key (i, axis) for the first, (i, axis, j) for regime j), never on a run's consecutive
+    steps. Steps with the same reports and evidence share one interface.
+    """
+    o, dt = scene.obstacles[i], scene.robot.dt
+    name = condition.interface
+    if name.partition(":")[0] == "tracker" and o.pipeline != "kalman":
+        raise ValueError(
+            f"interface 'tracker' needs a Kalman pipeline: obstacle {i + 1} has '{o.pipeline}'"
+        )
+    schedule = axis_schedule(scene, i, axis, condition.rho)
+    values = [o.values_at(k) for k in range(scene.robot.max_steps)]
+    moving = o.moving_axes()[axis]
+    laws = None
+    if o.pipeline == "injected":
+        by_regime = [
+            make_error_law(
+                v.sigma_p[axis], v.sigma_v[axis],
+                condition.rho if v.rho is None else v.rho[axis],
+                model.marginals, model.dependence,
+            )
+            for v in o.regime_values
+        ]  # fmt: skip
+        laws = tuple(by_regime[j] for j in schedule.regime)
+    calibration = {}
+    interfaces, shared = [], {}
+    for k in range(scene.robot.max_steps):
+        j = int(schedule.regime[k])
+        if j not in calibration:
+            calibration[j] = _calibration(o, schedule, laws, k, j, scene, model, key, i, axis)
+        errors, motion_normals = calibration[j]
+        p = None if schedule.filter_covariance is None else schedule.filter_covariance[k]
+        reports = MarginalReport(float(schedule.sigma_p[k]), float(schedule.sigma_v[k]))
+        rho_k = float(schedule.rho[k])
+        ident = (reports, rho_k, j, None if p is None else tuple(p.ravel()))
+        interface = shared.get(ident)
+        if interface is None:
+            evidence = Evidence(
+                rho=rho_k,
+                calibration_errors=errors,
+                filter_covariance=p,
+                motion_normals=motion_normals if moving else None,
+            )
+            interface = make_interface(name, reports, evidence)
+            shared[ident] = interface
+        interfaces.append(interface)
+    window = o.window if o.pipeline == "difference" else 0
+    return AxisModel(
+        law=None if laws is None else laws[0],
+        interface=interfaces[0],
+        pipeline=o.pipeline,
+        schedule=schedule,
+        interfaces=tuple(interfaces),
+        laws=laws,
+        window=window,
+        dt=dt,
+        direction=o.direction,
+        moving=moving,
+        sigma_z=np.array([v.sigma_z[axis] for v in values]),
+    )
+
+
+def _calibration(o, schedule, laws, k, j, scene, model, key, i, axis):
+    """Regime j's calibration errors (n_cal, 2) and motion normals (n_cal,)."""
+    ckey = key if j == 0 else (i, axis, j)
+    extra = generator(model.seed, Stream.PIPELINE_CALIBRATION, i, axis, j).standard_normal(
+        (2, model.n_cal)
+    )
+    if o.pipeline == "injected":
+        errors = calibration_errors(laws[k], model.seed, model.n_cal, ckey)
+        if scene.common is not None:  # the localisation error on the position
+            errors[:, 0] = errors[:, 0] + scene.common.sigma * extra[0]
+    else:
+        cov = schedule.stationary[j]
+        sp, sv = float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
+        law = make_error_law(sp, sv, float(np.clip(cov[0, 1] / (sp * sv), -1.0, 1.0)))
+        errors = calibration_errors(law, model.seed, model.n_cal, ckey)
+    return errors, extra[1]
 
 
 def scene_chunk_engine(engine: str) -> Callable[[SceneDraws, SceneRule, Scene], SceneOutcomes]:

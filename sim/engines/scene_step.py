@@ -20,36 +20,94 @@ import numpy as np
 from estimators import Interface
 from estimators.laws import INDEPENDENT_IN_TIME, TemporalDependence
 from planners.scene import ScenePlan, ScenePlanner
+from sim.engines.scene_pipelines import CommonState, ObstacleMotion, axis_estimators
 from sim.model.outcomes import NO_COLLISION
 from sim.model.scene import Scene
 from sim.model.scene_outcomes import SceneOutcomes
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AxisModel:
-    """One lane axis of one obstacle: its error law and the interface deployed on it."""
+    """One lane axis of one obstacle: its estimator pipeline and the interfaces deployed on it.
+
+    Attributes:
+        law: The error law of injected errors (of the first regime; None for a pipeline).
+        interface: The interface of step 0.
+        pipeline: "injected", "difference" or "kalman" (SPEC section 11).
+        schedule: The pipeline's `estimators.pipelines.AxisSchedule` (reports, true law,
+            filter) per step, or None for section 10's injected errors.
+        interfaces: The interface of each step, where it changes over the steps (regimes).
+        laws: The injected law of each step, where regimes change it.
+        window: A difference pipeline's window m [steps].
+        dt: The control step [s].
+        direction: The lane's unit vector in the route frame (the localisation error's
+            projection).
+        moving: Whether the truth accelerates on this axis (a Kalman pipeline's).
+        sigma_z: A pipeline's detection noise at each step [m].
+    """
 
     law: object
     interface: Interface
+    pipeline: str = "injected"
+    schedule: object = None
+    interfaces: tuple[Interface, ...] | None = None
+    laws: tuple | None = None
+    window: int = 0
+    dt: float = 0.0
+    direction: tuple[float, float] = (0.0, 1.0)
+    moving: bool = False
+    sigma_z: np.ndarray | None = None
+
+    def law_at(self, k: int):
+        return self.law if self.laws is None else self.laws[k]
+
+    def interface_at(self, k: int) -> Interface:
+        return self.interface if self.interfaces is None else self.interfaces[k]
+
+    def motion_at(self, k: int):
+        """h -> the variance the truth's acceleration adds by horizon h, or None."""
+        if not self.moving:
+            return None
+        schedule = self.schedule
+        return lambda h: schedule.motion_variance(k, h)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SceneRule:
     """Everything that decides a scene's step besides the world.
 
     Attributes:
         axes: Per obstacle, the (along, across) `AxisModel` (across None: exact axis).
         planner: The go/stop planner over all obstacles.
-        temporal: Dependence of the errors across steps (each axis's driving normals).
+        temporal: Dependence of injected errors across steps (each axis's driving normals).
+        common: The robot's localisation error (`sim.model.scene.Common`), or None.
+        dt: The control step [s].
     """
 
     axes: tuple[tuple[AxisModel, AxisModel | None], ...]
     planner: ScenePlanner
     temporal: TemporalDependence = INDEPENDENT_IN_TIME
+    common: object = None
+    dt: float = 0.0
 
     @property
     def interfaces(self) -> tuple[tuple[Interface, Interface | None], ...]:
         return tuple((a.interface, None if c is None else c.interface) for a, c in self.axes)
+
+    @property
+    def has_pipelines(self) -> bool:
+        """Whether any axis is section 11's (a pipeline, regimes or a common error)."""
+        return self.common is not None or any(
+            m is not None and m.schedule is not None for axes in self.axes for m in axes
+        )
+
+    def interfaces_at(self, k: int):
+        return tuple(
+            (a.interface_at(k), None if c is None else c.interface_at(k)) for a, c in self.axes
+        )
+
+    def motions_at(self, k: int):
+        return tuple((a.motion_at(k), None if c is None else c.motion_at(k)) for a, c in self.axes)
 
 
 @dataclass(frozen=True)
@@ -71,6 +129,8 @@ class SceneStep:
     offset_after: np.ndarray
     collided: np.ndarray  # (n, N) discrete overlap after the move
     swept_collided: np.ndarray  # (n, N) overlap at some instant of the step
+    truth: tuple = ()  # per obstacle (along, along velocity, across, across velocity)
+    detections: tuple = ()  # per obstacle (along, across) detections of a pipeline, or None
 
     @property
     def go(self) -> np.ndarray:
@@ -83,28 +143,18 @@ class ScenePhysics(Protocol):
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
         """Robot route coordinate u (n,) and obstacle lane offsets (n, N) [m]."""
 
-    def move(self, go: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def across_offsets(self, obstacles) -> dict[int, np.ndarray]:
+        """The across-lane offsets (n,) of the given obstacles (those that can leave their
+        lane) [m]."""
+
+    def move(self, go: np.ndarray, moving: dict) -> tuple[np.ndarray, ...]:
         """Advance one step; (u, offsets) after it and the (n, N) discrete and swept
-        contact flags."""
+        contact flags. `moving`: per accelerating obstacle, its (along, across) mean
+        velocity over the step (2, n) and acceleration (2, n); the others keep their
+        speed along their lanes."""
 
     def keep(self, running: np.ndarray) -> None:
         """Drop the trials whose flag is False."""
-
-
-class _Errors:
-    """The errors of one lane axis of one obstacle, step by step (its AR(1) state too)."""
-
-    def __init__(self, model: AxisModel, normals, temporal: TemporalDependence) -> None:
-        self.model, self.normals, self.temporal = model, normals, temporal
-        self.latent = None
-
-    def draw(self, k: int, idx: np.ndarray | None):
-        self.latent = self.temporal.advance(self.latent, self.normals(k, idx))
-        return self.model.law.from_standard_normals(self.latent[0], self.latent[1])
-
-    def keep(self, running: np.ndarray) -> None:
-        if self.latent is not None and self.temporal.phi != 0.0:  # fresh errors keep nothing
-            self.latent = self.latent[:, running]
 
 
 def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene, on_step=None):
@@ -118,37 +168,47 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
     out = SceneOutcomes.empty(n, n_obs, robot.max_steps)
     idx = np.arange(n)
     speed = draws.speed
-    along = [
-        _Errors(a, lambda k, t, i=i: draws.along(i, k, t), rule.temporal)
-        for i, (a, _) in enumerate(rule.axes)
-    ]
-    across = [
-        None if c is None else _Errors(c, lambda k, t, i=i: draws.across(i, k, t), rule.temporal)
-        for i, (_, c) in enumerate(rule.axes)
-    ]
+    motion = ObstacleMotion(rule, draws, speed)
+    common = None if rule.common is None else CommonState(rule.common, draws, None)
+    u, offset = physics.positions()
+    across = physics.across_offsets(motion.across) if motion.across else {}
+    first_truth = [_truth(i, offset, speed, across, motion, None) for i in range(n_obs)]
+    estimators = axis_estimators(rule, draws, first_truth, common)
     stops = np.zeros(n, dtype=np.int32)
     risk_sum, decisions = np.zeros(n), np.zeros(n, dtype=np.int32)
-    interfaces = rule.interfaces
+    plain = not rule.has_pipelines
+    interfaces, motions = rule.interfaces, None
     for k in range(robot.max_steps):
         if idx.size == 0:
             break
-        u, offset = physics.positions()
+        if k:
+            u, offset = physics.positions()
+            across = physics.across_offsets(motion.across) if motion.across else {}
         some = None if idx.size == n else idx
-        errors, estimates = [], []
         speed_now = speed if some is None else speed[idx]
+        c = None if common is None else common.at(k, some)
+        truth, errors, estimates, detections = [], [], [], []
         for i in range(n_obs):
-            e_pa, e_va = along[i].draw(k, some)
-            ea = (offset[:, i] + e_pa, speed_now[:, i] + e_va)
-            if across[i] is None:
+            t = _truth(i, offset, speed_now, across, motion, some)
+            along, across_axis = estimators[i]
+            pa, va, e_pa, e_va, za = along.observe(k, some, t[0], t[1], c)
+            if across_axis is None:
                 errors.append((e_pa, e_va, None, None))
-                estimates.append((*ea, None, None))
+                estimates.append((pa, va, None, None))
+                detections.append((za, None))
             else:
-                e_pc, e_vc = across[i].draw(k, some)
+                pc, vc, e_pc, e_vc, zc = across_axis.observe(k, some, t[2], t[3], c)
                 errors.append((e_pa, e_va, e_pc, e_vc))
-                estimates.append((*ea, e_pc, e_vc))  # the lane's across offset is 0
-        plan = rule.planner.plan(interfaces, u, estimates)
+                estimates.append((pa, va, pc, vc))
+                detections.append((za, zc))
+            truth.append(t)
+        if not plain:
+            interfaces, motions = rule.interfaces_at(k), rule.motions_at(k)
+        plan = rule.planner.plan(interfaces, u, estimates, motions)
         go = plan.go
-        u_after, offset_after, hit, hit_swept = physics.move(go)
+        motion.draw(k, some)
+        u_after, offset_after, hit, hit_swept = physics.move(go, motion.step_velocity())
+        motion.advance()
         stops += ~go
         deciding = go & ~plan.committed
         risk_sum[idx[deciding]] += plan.risk[deciding]
@@ -158,7 +218,7 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
             on_step(
                 SceneStep(
                     k, idx, u, offset, tuple(errors), tuple(estimates), plan,
-                    u_after, offset_after, hit, hit_swept,
+                    u_after, offset_after, hit, hit_swept, tuple(truth), tuple(detections),
                 )
             )  # fmt: skip
         done = u_after >= robot.u_goal - robot.goal_tolerance
@@ -167,13 +227,26 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
             out.finish(finished, k + 1, stops[done])
             running = ~done
             idx, stops = idx[running], stops[running]
-            for e in (*along, *across):
-                if e is not None:
-                    e.keep(running)
+            for pair in estimators:
+                for e in pair:
+                    if e is not None:
+                        e.keep(running)
+            motion.keep(running)
+            if common is not None:
+                common.keep(running)
             physics.keep(running)
     out.stop_steps[idx] = stops  # the trials that timed out
     out.go_risk_sum[:], out.go_decisions[:] = risk_sum, decisions
     return out
+
+
+def _truth(i, offset, speed, across, motion, some):
+    """Obstacle i's truth (along offset, along velocity, across offset, across velocity) of
+    the running trials; the across pair None for an obstacle held on its lane [m, m/s]."""
+    if i in motion.velocity:
+        v = motion.velocity[i]
+        return offset[:, i], v[0], across.get(i), v[1] if i in across else None
+    return offset[:, i], speed[:, i], None, None
 
 
 __all__ = ["NO_COLLISION", "AxisModel", "SceneRule", "SceneStep", "run_scene_trials"]

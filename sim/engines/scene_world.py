@@ -23,13 +23,17 @@ import numpy as np
 import pymunk
 
 from sim.engines.scene_step import SceneRule, run_scene_trials
+from sim.model.collision import swept_overlap_quadratic
 from sim.model.scene import (
     Scene,
     crossing_point,
     in_route_frame,
     lane_direction,
+    lane_normal,
     lane_offset,
+    lane_velocity,
     route_coordinate,
+    step_curvature,
 )
 from sim.model.scene_draws import OneSceneTrial, SceneDraws
 from sim.model.scene_outcomes import SceneOutcomes
@@ -95,6 +99,14 @@ class SceneWorld:
         p = self.bodies[i].position
         return lane_offset(p.x, p.y, self.points[i], self.lanes[i])
 
+    def across_offset(self, i: int) -> float:
+        p = self.bodies[i].position
+        return lane_offset(p.x, p.y, self.points[i], lane_normal(self.lanes[i]))
+
+    def set_lane_velocity(self, i: int, along: float, across: float) -> None:
+        """Obstacle i's velocity for the next step, given in its lane's frame [m/s]."""
+        self.bodies[i].velocity = lane_velocity(along, across, self.lanes[i])
+
     def relative_position(self, i: int) -> tuple[float, float]:
         """Obstacle i's centre in the robot's frame, x along the route [m]."""
         p, r = self.bodies[i].position, self.robot.position
@@ -122,20 +134,36 @@ class SceneWorldPhysics:
     def __init__(self, scene: Scene, start_offset, speed) -> None:
         self.world = SceneWorld(scene, start_offset, speed)
         self.n = scene.n_obstacles
+        self.dt = scene.robot.dt
+        self.half_widths = [o.collision_half_width(scene.robot) for o in scene.obstacles]
 
     def positions(self):
         w = self.world
         return np.array([w.route_coordinate()]), np.array([[w.offset(i) for i in range(self.n)]])
 
-    def move(self, go):
+    def across_offsets(self, obstacles):
+        return {i: np.array([self.world.across_offset(i)]) for i in obstacles}
+
+    def move(self, go, moving=None):
         w = self.world
+        moving = moving or {}
         start = [w.relative_position(i) for i in range(self.n)]
+        for i, (v, _) in moving.items():
+            w.set_lane_velocity(i, float(v[0][0]), float(v[1][0]))
         w.step(bool(go[0]))
         touching = w.touching
-        swept = [
-            touching[i] or w.swept_contact(i, start[i], w.relative_position(i))
-            for i in range(self.n)
-        ]
+        swept = []
+        for i in range(self.n):
+            end = w.relative_position(i)
+            if i in moving:  # a quadratic path: the analytic test both engines share
+                a = moving[i][1]
+                bx, by = step_curvature(float(a[0][0]), float(a[1][0]), w.lanes[i], w.d, self.dt)
+                path = swept_overlap_quadratic(
+                    start[i][0], end[0], start[i][1], end[1], bx, by, self.half_widths[i]
+                )
+                swept.append(touching[i] or bool(path))
+            else:
+                swept.append(touching[i] or w.swept_contact(i, start[i], end))
         return *self.positions(), np.array([touching]), np.array([swept])
 
     def keep(self, running) -> None:

@@ -48,7 +48,9 @@ ALL_BOUND = 0.5  # the bound RB of a parameterised interface in `all` (budget:0.
 
 def _every_interface() -> tuple[str, ...]:
     """Every registered interface: the paper's four first, then the registry's order."""
-    names = [f"{k}:{ALL_BOUND:g}" if c.takes_parameter else k for k, c in INTERFACES.items()]
+    names = [
+        f"{k}:{ALL_BOUND:g}" if c.takes_parameter else k for k, c in INTERFACES.items() if c.in_all
+    ]
     return (*PAPER_INTERFACES, *(n for n in names if n not in PAPER_INTERFACES))
 
 
@@ -60,7 +62,8 @@ INTERFACE = Option(
     ",".join(PAPER_INTERFACES),
     "interfaces, comma-separated: "
     + ", ".join(available_interfaces())
-    + f"; paper: the paper's four; all: every one (budget as budget:{ALL_BOUND:g})",
+    + f"; paper: the paper's four; all: every one (budget as budget:{ALL_BOUND:g}) but "
+    "tracker, which needs a scene whose obstacles have Kalman pipelines",
     kind=str,
     many=True,
     parse=canonical_interface_name,
@@ -123,8 +126,21 @@ HORIZON = Option(
 ERROR_MODEL = (SIGMA_P, SIGMA_V, MARGINALS, DEPENDENCE)
 
 
+def _filter_interfaces(values: dict) -> list[str]:
+    """The interfaces asked for that need a tracking filter's covariance (tracker)."""
+    names = values.get("interface", ())
+    names = (names,) if isinstance(names, str) else names
+    return [n for n in names if not INTERFACES[n.partition(":")[0]].in_all]
+
+
 def check_error_model(values: dict) -> None:
-    """Refuse a copula that cannot reach one of the correlations (`--rho`), in one line."""
+    """Refuse a copula that cannot reach one of the correlations (`--rho`), and an
+    interface that needs a tracking filter (there is none without a scene), in one line."""
+    for name in _filter_interfaces(values):
+        raise UsageError(
+            f"--interface: '{name}' needs a Kalman pipeline: give --scene with a scene "
+            'whose obstacles have pipeline = "kalman" (e.g. --scene kalman-crossing)'
+        )
     rhos = values["rho"] if isinstance(values["rho"], tuple) else (values["rho"],)
     for rho in rhos:
         try:
@@ -214,10 +230,17 @@ def scene_of(values: dict, table) -> object | None:
             )
     if "max_steps" in values and values["max_steps"] != defaults["max_steps"]:
         scene = scene.with_max_steps(values["max_steps"])
+    for name in _filter_interfaces(values):
+        for i, o in enumerate(scene.obstacles, start=1):
+            if o.pipeline != "kalman":
+                raise UsageError(
+                    f"--interface: '{name}' needs a Kalman pipeline on every obstacle; "
+                    f"obstacle {i} of scene '{scene.name}' has pipeline '{o.pipeline}'"
+                )
     rhos = values["rho"] if isinstance(values["rho"], tuple) else (values["rho"],)
     for i, o in enumerate(scene.obstacles, start=1):
         for axis in (0, 1):
-            if o.exact(axis):
+            if o.exact(axis) or o.pipeline != "injected":
                 continue
             for rho in rhos:
                 try:

@@ -33,6 +33,12 @@ class Stream(IntEnum):
     SCENE_ACROSS = 9  # a scene's across-lane normals, keyed by block and obstacle
     SCENE_CALIBRATION = 10  # calibration sets of a scene's other obstacle axes
     SCENE_OPENLOOP = 11  # a scene's held-out open-loop normals, keyed by (obstacle, axis)
+    PIPELINE_DETECTIONS = 12  # a pipeline's detection noise (along, across), block, obstacle
+    PIPELINE_MOTION = 13  # a Kalman obstacle's accelerations (along, across), block, obstacle
+    PIPELINE_START = 14  # a pipeline's state before step 0 (initial errors, earlier detections)
+    COMMON_ERROR = 15  # the robot's localisation error (route frame), keyed by block
+    COMMON_PAST = 16  # that error before step 0 (a difference window's), keyed by block
+    PIPELINE_CALIBRATION = 17  # extra calibration normals, keyed by (obstacle, axis, regime)
 
 
 def generator(seed: int, stream: Stream, *key: int) -> np.random.Generator:

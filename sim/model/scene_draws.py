@@ -4,8 +4,14 @@ Obstacle 1 takes section 6's block streams exactly (its start, speed and along-l
 normals), so the scene `crossing` is section 4 bit for bit. Every further quantity has a
 stream of its own, keyed by (seed, purpose, block, obstacle): obstacle i > 1's worlds and
 along-lane normals (`Stream.SCENE_OBSTACLES`), and each obstacle's across-lane normals
-(`Stream.SCENE_ACROSS`, drawn only for an axis with errors). Adding an obstacle or an axis
-therefore changes no other draw, and a trial stays a pure function of (seed, index).
+(`Stream.SCENE_ACROSS`, drawn only for an axis with errors). Section 11's pipelines draw
+from streams of their own, made when first asked for: per obstacle, its detection noise
+(`Stream.PIPELINE_DETECTIONS`), its accelerations (`Stream.PIPELINE_MOTION`) and its state
+before step 0 (`Stream.PIPELINE_START`), each a pair (along, across) per step; per scene,
+the robot's localisation error (`Stream.COMMON_ERROR`, and `Stream.COMMON_PAST` before
+step 0). A pipeline obstacle keeps obstacle i's worlds, so every pipeline meets the same
+starts and speeds. Adding an obstacle, an axis or a pipeline therefore changes no other
+draw, and a trial stays a pure function of (seed, index).
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ class SceneDraws:
         self.start_offset = np.column_stack([d.obstacle_y0 for d in self.along_draws])
         self.speed = np.column_stack([d.obstacle_speed for d in self.along_draws])
         self._asked, self._blocks = None, None
+        self._seed, self._extra = seed, {}
 
     @property
     def n_trials(self) -> int:
@@ -68,6 +75,18 @@ class SceneDraws:
         """Obstacle i's across-lane normals at `step` (an axis with errors only)."""
         return self.across_draws[i].normals(step, trials, self._wanted(trials))
 
+    def pipeline(self, stream: Stream, i: int | None, step: int, trials=None) -> np.ndarray:
+        """Normals (along, across) at `step` of a section 11 stream: obstacle i's
+        (`PIPELINE_DETECTIONS`, `PIPELINE_MOTION`, `PIPELINE_START`: its j-th pair before
+        step 0) or the scene's (i None: `COMMON_ERROR`, `COMMON_PAST`), shape (2, n)."""
+        key = (stream, i)
+        draws = self._extra.get(key)
+        if draws is None:
+            keys = () if i is None else (i,)
+            draws = TrialDraws(self._seed, self.start, self.stop, None, stream, keys)
+            self._extra[key] = draws
+        return draws.normals(step, trials, self._wanted(trials))
+
     def _wanted(self, trials):
         """The blocks of `trials`, found once for every stream asked for the same trials."""
         if trials is None:
@@ -77,7 +96,7 @@ class SceneDraws:
         return self._blocks
 
     def release(self) -> None:
-        for d in (*self.along_draws, *self.across_draws):
+        for d in (*self.along_draws, *self.across_draws, *self._extra.values()):
             if d is not None:
                 d.release()
 
@@ -98,3 +117,6 @@ class OneSceneTrial:
 
     def across(self, i: int, step: int, trials=None) -> np.ndarray:
         return self.draws.across(i, step, self._one)
+
+    def pipeline(self, stream, i, step: int, trials=None) -> np.ndarray:
+        return self.draws.pipeline(stream, i, step, self._one)

@@ -62,7 +62,7 @@ def scene_named(name: str) -> Scene:
 
 def every_interface() -> list[str]:
     """Every registered interface (a parameterised one at 0.5)."""
-    return [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items()]
+    return [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items() if c.in_all]
 
 
 def differing(a, b) -> list:
