@@ -49,7 +49,7 @@ mkdir -p "$OUT"
   --interface independence,empirical,oracle,robust,conformal,budget:0.5 \
   --rrd "$WORK/timeout.rrd" >/dev/null
 "$BIN/composim" paper --quick --quiet --out "$WORK/paper" >/dev/null
-for scene in diagonal:61 intersection:35 crosswalk:179; do
+for scene in diagonal:61 intersection:35 crosswalk:179 regimes-crossing:373; do
   "$BIN/composim" trial --scene "${scene%%:*}" --rho 0.9 --index "${scene##*:}" \
     --rrd "$WORK/scene_${scene%%:*}.rrd" --format json >"$WORK/scene_${scene%%:*}.json"
 done
@@ -116,6 +116,7 @@ else:
         (f"{work}/scene_diagonal.rrd", scene_collision("diagonal"), f"{out}/scene_diagonal.png"),
         (f"{work}/scene_intersection.rrd", scene_collision("intersection"),
          f"{out}/scene_intersection.png"),
+        (f"{work}/scene_regimes-crossing.rrd", 14, f"{out}/pipeline_trial.png"),  # rain from 12
     ]
 port = free_port()
 command = [rerun, "--bind", "127.0.0.1", "--port", str(port), "--window-size", size]

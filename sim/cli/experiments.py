@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 import warnings
@@ -74,12 +75,28 @@ def cmd_closedloop(args) -> int:
     if n_record and not args.out:
         raise UsageError("--record-collisions needs --out DIR (recordings go to DIR/recordings/)")
     rrd = rrd_path(args)
+    log_path = residual_log_path(args, rrd)
+    residuals = None if log_path is None else closedloop.residual_log(config)
     run = open_run(args, "closedloop", config.as_dict())
     t0 = time.perf_counter()
-    result = closedloop.run_closedloop(config, progress=progress("closedloop", config.trials))
+    result = closedloop.run_closedloop(
+        config, progress=progress("closedloop", config.trials), residuals=residuals
+    )
     elapsed = time.perf_counter() - t0
     n_runs = config.trials * len(result.conditions)
     log(f"closedloop: {n_runs} trial-conditions in {elapsed:.2f} s ({config.engine} engine)")
+    if residuals is not None:
+        from sim.experiments.residuals import write_residual_log
+
+        t1 = time.perf_counter()
+        table = residuals.table()
+        write_residual_log(log_path, table)
+        log(
+            f"closedloop: wrote {table.num_rows} residual rows to {log_path} in "
+            f"{time.perf_counter() - t1:.2f} s; audit them with:"
+        )
+        group = "regime" if len(set(config.rho)) == 1 else "rho"  # rows of one rho each
+        log(f"  composim audit {log_path} --sigmas sigma_p,sigma_v --group-by {group}")
     document = closedloop.closedloop_document(config, result)
     emit(args, document, CLOSEDLOOP_COLUMNS)
     if "obstacles" in document and args.format == "table":
@@ -102,6 +119,19 @@ def cmd_closedloop(args) -> int:
         write_summaries(run, document["rows"], CLOSEDLOOP_COLUMNS, extra)
         run.finish()
     return 0
+
+
+def residual_log_path(args, rrd):
+    """The checked --log-residuals path, or None (refused before any work, one line)."""
+    text = getattr(args, "log_residuals", None)
+    if text is None:
+        return None
+    from sim.experiments.residuals import OPTION, check_log_path
+
+    path = check_log_path(text, force=args.force, out=args.out)
+    if rrd is not None and os.path.abspath(path) == os.path.abspath(rrd):
+        raise UsageError(f"{OPTION}: '{path}' is also the recording of --rrd")
+    return path
 
 
 def failure_file_name(rho: float, alpha: float, index: int, trials: int) -> str:

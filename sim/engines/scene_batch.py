@@ -126,7 +126,13 @@ class SceneArrayPhysics:
         self._relative = [(x[running], y[running]) for x, y in self._relative]
 
 
-def run_scene_chunk(draws: SceneDraws, rule: SceneRule, scene: Scene) -> SceneOutcomes:
-    """Run every trial of `draws` to its end under one condition, all at once."""
+def run_scene_chunk(
+    draws: SceneDraws, rule: SceneRule, scene: Scene, on_step=None
+) -> SceneOutcomes:
+    """Run every trial of `draws` to its end under one condition, all at once.
+
+    Args:
+        on_step: Called with each `SceneStep` (its `trials` index the set), or None.
+    """
     physics = SceneArrayPhysics(scene, draws.start_offset, draws.speed)
-    return run_scene_trials(draws, rule, physics, scene)
+    return run_scene_trials(draws, rule, physics, scene, on_step)

@@ -7,8 +7,9 @@ implements only the crossing) and "pymunk" (`sim.engines.scene_world`).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache, partial
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from estimators.pipelines import (
 )
 from planners.scene import ScenePlanner
 from sim.engines.scene_batch import run_scene_chunk
-from sim.engines.scene_step import AxisModel, SceneRule
+from sim.engines.scene_step import AxisModel, SceneRule, SceneStep
 from sim.model.deployment import Condition, calibration_errors, deploy_interface
 from sim.model.randomness import TRIAL_BLOCK, Stream, generator
 from sim.model.scene import AXES, Scene
@@ -134,6 +135,13 @@ def axis_schedule(scene: Scene, i: int, axis: int, rho: float) -> AxisSchedule:
     return kalman_schedule(dt, sigma_z, q, q_true, regime)
 
 
+@lru_cache(maxsize=64)
+def _shared_schedule(scene: Scene, i: int, axis: int, rho: float) -> AxisSchedule:
+    """`axis_schedule`, computed once for every condition of a batch (a schedule is
+    read-only: frozen arrays)."""
+    return axis_schedule(scene, i, axis, rho)
+
+
 def pipeline_axis(
     condition: Condition, scene: Scene, i: int, axis: int, model: SceneModel, key
 ) -> AxisModel:
@@ -152,7 +160,8 @@ def pipeline_axis(
         raise ValueError(
             f"interface 'tracker' needs a Kalman pipeline: obstacle {i + 1} has '{o.pipeline}'"
         )
-    schedule = axis_schedule(scene, i, axis, condition.rho)
+    law_rho = condition.rho if o.pipeline == "injected" else 0.0  # a pipeline makes its own
+    schedule = _shared_schedule(scene, i, axis, law_rho)
     values = [o.values_at(k) for k in range(scene.robot.max_steps)]
     moving = o.moving_axes()[axis]
     laws = None
@@ -168,14 +177,15 @@ def pipeline_axis(
         laws = tuple(by_regime[j] for j in schedule.regime)
     calibration = {}
     interfaces, shared = [], {}
+    sigma_p, sigma_v, rho = schedule.sigma_p, schedule.sigma_v, schedule.rho  # once, not per step
     for k in range(scene.robot.max_steps):
         j = int(schedule.regime[k])
         if j not in calibration:
             calibration[j] = _calibration(o, schedule, laws, k, j, scene, model, key, i, axis)
         errors, motion_normals = calibration[j]
         p = None if schedule.filter_covariance is None else schedule.filter_covariance[k]
-        reports = MarginalReport(float(schedule.sigma_p[k]), float(schedule.sigma_v[k]))
-        rho_k = float(schedule.rho[k])
+        reports = MarginalReport(float(sigma_p[k]), float(sigma_v[k]))
+        rho_k = float(rho[k])
         ident = (reports, rho_k, j, None if p is None else tuple(p.ravel()))
         interface = shared.get(ident)
         if interface is None:
@@ -222,7 +232,16 @@ def _calibration(o, schedule, laws, k, j, scene, model, key, i, axis):
     return errors, extra[1]
 
 
-def scene_chunk_engine(engine: str) -> Callable[[SceneDraws, SceneRule, Scene], SceneOutcomes]:
+# Called with a `SceneStep`, the global index of its chunk's first trial and the rule.
+SceneObserver = Callable[[SceneStep, int, SceneRule], None]
+
+
+def _observed(observe: SceneObserver, first: int, rule: SceneRule, step: SceneStep) -> None:
+    observe(step, first, rule)
+
+
+def scene_chunk_engine(engine: str) -> Callable[..., SceneOutcomes]:
+    """The chunk runner of an engine: (draws, rule, scene, on_step=None) -> outcomes."""
     if engine in ("batch", "numpy"):
         return run_scene_chunk
     if engine == "pymunk":
@@ -242,20 +261,34 @@ def run_scene_batch(
     chunk_trials: int = DEFAULT_SCENE_CHUNK,
     first_trial: int = 0,
     on_chunk: Callable[[int], None] | None = None,
+    observers: Mapping[int, SceneObserver] | None = None,
 ) -> list[SceneOutcomes]:
     """Run trials [first_trial, first_trial + trials) of `scene` under every
     (condition, combine); one `SceneOutcomes` per condition, in order. The result depends
-    neither on `chunk_trials` nor on the engine."""
+    neither on `chunk_trials` nor on the engine.
+
+    Args:
+        observers: Condition index -> called with each `SceneStep` of that condition, the
+            global index of its chunk's first trial (a step's trial i is trial
+            first + step.trials[i]) and the condition's `SceneRule` (residual logs). They
+            only read: the outcomes are the same with or without them.
+    """
     if chunk_trials < 1:
         raise ValueError("chunk_trials must be at least 1")
     run_one = scene_chunk_engine(engine)
     rules = [scene_rule(c, scene, model, combine) for c, combine in conditions]
     parts: list[list[SceneOutcomes]] = [[] for _ in rules]
+    observers = observers or {}
     stop = first_trial + trials
     for start in range(first_trial, stop, chunk_trials):
         draws = SceneDraws(model.seed, start, min(start + chunk_trials, stop), scene)
         for i, rule in enumerate(rules):
-            parts[i].append(run_one(draws, rule, scene))
+            observe = observers.get(i)
+            if observe is None:
+                parts[i].append(run_one(draws, rule, scene))
+            else:
+                on_step = partial(_observed, observe, start, rule)
+                parts[i].append(run_one(draws, rule, scene, on_step))
         draws.release()
         if on_chunk is not None:
             on_chunk(draws.n_trials)

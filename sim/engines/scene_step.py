@@ -68,8 +68,47 @@ class AxisModel:
         """h -> the variance the truth's acceleration adds by horizon h, or None."""
         if not self.moving:
             return None
-        schedule = self.schedule
-        return lambda h: schedule.motion_variance(k, h)
+        motions = self.__dict__.get("_motions")
+        if motions is None:
+            motions = {}
+            object.__setattr__(self, "_motions", motions)  # a cache, not a field
+        motion = motions.get(k)
+        if motion is None:
+            motion = motions[k] = _Motion(self.schedule, k)
+        return motion
+
+
+class _Motion:
+    """h -> `schedule.motion_variance(k, h)`, a scalar h's value remembered.
+
+    Conformal asks for it once per distinct horizon and step: the same few horizons at
+    every step. Steps within the constant tail of q_true share their values (the variance
+    is then the same expression of h, bit for bit, whatever the step).
+    """
+
+    def __init__(self, schedule, k: int) -> None:
+        self.schedule, self.k = schedule, k
+        q = schedule.q_true
+        changes = np.flatnonzero(q[1:] != q[:-1])
+        tail = int(changes[-1]) + 1 if changes.size else 0  # q_true[tail:] is constant
+        self.values = _Motion.values_of(schedule, min(k, len(q) - 1) if k < tail else tail)
+
+    @staticmethod
+    def values_of(schedule, key: int) -> dict:
+        cache = schedule.__dict__.get("_motion_values")
+        if cache is None:
+            cache = {}
+            object.__setattr__(schedule, "_motion_values", cache)
+        return cache.setdefault(key, {})
+
+    def __call__(self, h):
+        if np.ndim(h):
+            return self.schedule.motion_variance(self.k, h)
+        x = float(h)
+        value = self.values.get(x)
+        if value is None:
+            value = self.values[x] = self.schedule.motion_variance(self.k, x)
+        return value
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,12 +18,13 @@ lanes and routes, within rounding otherwise.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pymunk
 
 from sim.engines.scene_step import SceneRule, run_scene_trials
-from sim.model.collision import swept_overlap_quadratic
+from sim.model.collision import may_overlap_in_step_quadratic, swept_overlap_quadratic
 from sim.model.scene import (
     Scene,
     crossing_point,
@@ -158,9 +159,11 @@ class SceneWorldPhysics:
             if i in moving:  # a quadratic path: the analytic test both engines share
                 a = moving[i][1]
                 bx, by = step_curvature(float(a[0][0]), float(a[1][0]), w.lanes[i], w.d, self.dt)
-                path = swept_overlap_quadratic(
-                    start[i][0], end[0], start[i][1], end[1], bx, by, self.half_widths[i]
-                )
+                (x0, y0), (x1, y1), hw = start[i], end, self.half_widths[i]
+                # the batch engine's cheap necessary condition first (most steps are far)
+                path = may_overlap_in_step_quadratic(
+                    x1, y1, x1 - x0, y1 - y0, bx, by, hw
+                ) and swept_overlap_quadratic(x0, x1, y0, y1, bx, by, hw)
                 swept.append(touching[i] or bool(path))
             else:
                 swept.append(touching[i] or w.swept_contact(i, start[i], end))
@@ -176,8 +179,22 @@ def run_scene_world_trial(draws, rule: SceneRule, scene: Scene, on_step=None) ->
     return run_scene_trials(draws, rule, physics, scene, on_step)
 
 
-def run_scene_world_chunk(draws: SceneDraws, rule: SceneRule, scene: Scene) -> SceneOutcomes:
-    """Every trial of `draws`, one at a time in the pymunk world (the reference engine)."""
-    return SceneOutcomes.concatenate(
-        [run_scene_world_trial(OneSceneTrial(draws, j), rule, scene) for j in range(draws.n_trials)]
-    )
+def run_scene_world_chunk(
+    draws: SceneDraws, rule: SceneRule, scene: Scene, on_step=None
+) -> SceneOutcomes:
+    """Every trial of `draws`, one at a time in the pymunk world (the reference engine).
+
+    Args:
+        on_step: Called with each `SceneStep`, its `trials` indexing `draws` (as the batch
+            engine's do), or None.
+    """
+    runs = []
+    for j in range(draws.n_trials):
+        observe = None if on_step is None else _in_the_set(on_step, j)
+        runs.append(run_scene_world_trial(OneSceneTrial(draws, j), rule, scene, observe))
+    return SceneOutcomes.concatenate(runs)
+
+
+def _in_the_set(on_step, j: int):
+    """`on_step` for trial j run alone: its steps' trial index 0 becomes j."""
+    return lambda step: on_step(replace(step, trials=step.trials + j))

@@ -11,6 +11,7 @@ import numpy as np
 from sim.engines import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch
 from sim.engines.scene_run import SceneModel, run_scene_batch
 from sim.experiments import parameters as p
+from sim.experiments.residuals import ResidualLog, crossing_scene
 from sim.model.deployment import Condition
 from sim.model.outcomes import OUTCOME_COLUMNS, TrialOutcomes, aggregate
 from sim.model.randomness import TRIAL_BLOCK, Stream, generator
@@ -154,6 +155,7 @@ def run_closedloop(
     *,
     first_trial: int = 0,
     trials: int | None = None,
+    residuals: ResidualLog | None = None,
 ) -> ClosedLoopResult:
     """Run every condition of `config` on the same matched trials.
 
@@ -161,32 +163,67 @@ def run_closedloop(
         progress: Called with the number of trials of each finished chunk.
         first_trial, trials: Run only trials [first_trial, first_trial + trials) (default:
             all of the config's trials); a trial's outcome does not depend on the range.
+        residuals: A `residual_log(config)` to fill with the residuals of the first
+            condition of each rho (`sim.experiments.residuals`); the outcomes are the same
+            with or without it. Without a scene the crossing is run once more for it,
+            through the scene engine on the scene `crossing` (section 4 bit for bit).
     """
     conditions = config.conditions()
     chunk = config.chunk_trials if config.engine == "batch" else TRIAL_BLOCK
+    n = config.trials if trials is None else trials
     if config.scene:
         scene_outcomes = run_scene_batch(
             [(c, config.combine) for c in conditions],
-            config.trials if trials is None else trials,
+            n,
             config.scene_model(),
             SceneModel.of(config.engine_model()),
             first_trial=first_trial,
             chunk_trials=chunk,
             on_chunk=progress,
             engine=config.engine,
+            observers=None if residuals is None else residuals.observers(conditions),
         )
         outcomes = [o.crossing() for o in scene_outcomes]
         return ClosedLoopResult(conditions, outcomes, scene_outcomes)
     outcomes = run_batch(
         conditions,
-        config.trials if trials is None else trials,
+        n,
         first_trial=first_trial,
         chunk_trials=chunk,
         on_chunk=progress,
         engine=config.engine,
         model=config.engine_model(),
     )
+    if residuals is not None:
+        first_of: dict[float, Condition] = {}
+        for c in conditions:
+            first_of.setdefault(c.rho, c)
+        firsts = list(first_of.values())
+        run_scene_batch(
+            [(c, "product") for c in firsts],
+            n,
+            residuals.scene,
+            SceneModel.of(config.engine_model()),
+            first_trial=first_trial,
+            chunk_trials=chunk,
+            engine=config.engine,
+            observers=residuals.observers(firsts),
+        )
     return ClosedLoopResult(conditions, outcomes)
+
+
+def residual_log(config: ClosedLoopConfig) -> ResidualLog:
+    """An empty residual log of `config`'s batch, for `run_closedloop(residuals=)`: of its
+    scene, or of section 4's crossing as the scene `crossing` (`crossing_scene`)."""
+    scene = config.scene_model() if config.scene else crossing_scene(config)
+    description = {
+        "command": "closedloop",
+        "scene": scene.name,
+        "source": scene.source,
+        "seed": config.seed,
+        "trials": config.trials,
+    }
+    return ResidualLog(scene, description)
 
 
 def condition_row(condition: Condition, outcomes: TrialOutcomes, dt: float) -> dict:

@@ -17,6 +17,7 @@ from scipy.special import ndtr
 from estimators.composition import composed_error
 from estimators.plane import lane_region
 from estimators.predictions import GaussianPrediction
+from sim.errors import UsageError
 from sim.experiments import parameters as p
 from sim.experiments.rows import is_count, is_fraction, is_number, is_share, row_problem
 from sim.model.deployment import deploy_interface
@@ -100,7 +101,13 @@ def config_from(values: dict) -> OpenLoopConfig:
     if not fields.pop("scene"):
         p.check_error_model(values)
         return OpenLoopConfig(**fields)
-    p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    scene = p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    if scene.has_pipelines:
+        raise UsageError(
+            f"--scene: scene '{scene.name}' has section 11 pipelines (or regimes, or a common "
+            "error), whose open loop is `composim pipelines` (its openloop.csv); openloop "
+            "--scene measures section 10's injected errors"
+        )
     return SceneOpenLoopConfig(**fields, scene=values["scene"])
 
 

@@ -187,7 +187,9 @@ SCENE = Option(
     "scene",
     "",
     "a scene: a built-in name (crossing, two-lanes, diagonal, crosswalk, intersection, "
-    "shallow, platoon) or a .toml file (SPEC section 10); none: section 4's crossing",
+    "shallow, platoon; with estimator pipelines: kalman-crossing, mismatched-crossing, "
+    "regimes-crossing, difference-crossing, common-two-lanes) or a .toml file (SPEC "
+    "sections 10 and 11); none: section 4's crossing",
     kind=str,
     parse=_scene_text,
 )
@@ -229,7 +231,19 @@ def scene_of(values: dict, table) -> object | None:
                 f"--{key.replace('_', '-')}: with --scene, the scene file sets it ({where})"
             )
     if "max_steps" in values and values["max_steps"] != defaults["max_steps"]:
-        scene = scene.with_max_steps(values["max_steps"])
+        steps = values["max_steps"]
+        for i, o in enumerate(scene.obstacles, start=1):  # a regime must still begin
+            for r in o.regimes:
+                if r.from_step >= steps:
+                    raise UsageError(
+                        f"--max-steps: {steps} ends every trial before step {r.from_step}, where "
+                        f"regime '{r.name}' of obstacle {i} of scene '{scene.name}' begins "
+                        f"(give at least {r.from_step + 1})"
+                    )
+        try:
+            scene = scene.with_max_steps(steps)
+        except ValueError as exc:  # nothing else depends on the step limit; one line anyway
+            raise UsageError(f"--max-steps: scene '{scene.name}': {exc}") from None
     for name in _filter_interfaces(values):
         for i, o in enumerate(scene.obstacles, start=1):
             if o.pipeline != "kalman":

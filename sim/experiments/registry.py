@@ -195,6 +195,16 @@ register(
                 " alpha, trial (default 0)",
                 "0",
             ),
+            Argument(
+                "--log-residuals",
+                "write the residuals of every trial, step and obstacle to PATH (.csv or "
+                ".parquet by its extension) for `composim audit PATH --sigmas sigma_p,sigma_v"
+                " --group-by regime`: columns rho, trial, step, obstacle (from 1), regime, "
+                "e_p, e_v, sigma_p, sigma_v (along the lane) and, where some obstacle's "
+                "across axis has errors, the same four with _across (empty where exact); "
+                "for each rho the steps each trial ran under that rho's first interface and "
+                "alpha, so audit one rho at a time (or --group-by rho)",
+            ),
             *output_arguments(rrd="write the batch statistics as a Rerun recording"),
         ),
         sweep=Sweepable(
@@ -231,6 +241,18 @@ register(
         command="sim.cli.scenes:cmd_scenes",
         arguments=(
             Argument("--workers", "worker processes (default 2)", "2"),
+            *output_arguments(),
+        ),
+    )
+)
+register(
+    Experiment(
+        name="pipelines",
+        help="scenes under estimator pipelines, closed and open loop (SPEC section 11)",
+        module="sim.experiments.pipelines",
+        command="sim.cli.pipelines:cmd_pipelines",
+        arguments=(
+            Argument("--workers", "worker processes; results do not depend on it (default 2)", "2"),
             *output_arguments(),
         ),
     )

@@ -8,6 +8,13 @@ crossing time with its 2x2 covariance, q_i, whether it is committed) and the con
 move. The command line prints these records and viz draws them; nothing is computed again
 to draw them.
 
+A scene of SPEC section 11 (a pipeline, regimes or a common error) adds to each obstacle's
+step a `PipelineStep`: the regime in force, the pipeline's detection in the world, the
+published position region at the estimate, and per lane axis the published reports, the
+true joint law of (e_p, e_v) (the pipeline's schedule), the Kalman filter's own P_k and
+the (e_p, e_v) covariance the interface composes at its tau; the replay lists the regime
+switches (`RegimeSwitch`). Section 10's scenes carry none of it.
+
 Lane frame: an obstacle's along axis is its lane's direction l, its across axis the left
 normal n = (-l_y, l_x) (counterclockwise from l); a lane-frame offset (A, B) is the world
 point crossing_point + A l + B n, and a lane-frame covariance diag(var_A, var_B) the world
@@ -31,12 +38,16 @@ from sim.experiments import trial
 from sim.experiments.closedloop import outcome_dict
 from sim.experiments.trial import OPTIONS, TrialConfig
 from sim.model.deployment import Condition
-from sim.model.scene import Scene, crossing_point, lane_direction
+from sim.model.scene import REGIME_VALUES, Scene, crossing_point, lane_direction
 from sim.model.scene_draws import OneSceneTrial, SceneDraws
 from sim.model.scene_outcomes import NO_OBSTACLE, SceneOutcomes
 
 Pair = tuple[float, float]
+Cov = tuple[float, float, float]  # a 2x2 symmetric matrix as (00, 01, 11)
 REGION_LEVEL = 0.95  # the predicted position's central region holds this much of its law
+NO_COVARIANCE: Cov = (float("nan"),) * 3  # an empirical law composes none (conformal)
+REGIME_UNITS = {"sigma_p": "m", "sigma_v": "m/s", "rho": "", "sigma_z": "m", "q": "m/s^2",
+                "q_true": "m/s^2"}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -114,6 +125,102 @@ class ObstacleStep:
     committed: bool  # the robot is past its crossing by `commit`: no longer stops for it
     collided: bool  # overlap after the move
     swept_collided: bool  # overlap at some instant of the step
+    pipeline: PipelineStep | None = None  # section 11's numbers (None: a section 10 scene)
+
+
+def correlation(cov: Cov) -> float:
+    """The correlation of a 2x2 covariance (0 where a variance is 0)."""
+    scale = np.sqrt(cov[0] * cov[2])
+    return float(cov[1] / scale) if scale > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class AxisLawStep:
+    """One lane axis of a section 11 obstacle at one step: what is published, what is true,
+    what the filter believes and what the interface composes, for (e_p, e_v) in the lane
+    frame [m, m/s]. The reports are exact (SPEC section 11): `sigma_p`, `sigma_v` are the
+    square roots of `true_cov`'s diagonal; the dependence is in its off-diagonal term."""
+
+    true_cov: Cov  # the true joint law of (e_p, e_v) after this step's detection
+    filter_cov: Cov | None  # a Kalman filter's own P_k (None: no filter)
+    assumed_cov: Cov  # the interface's (e_p, e_v) covariance at its tau (NaN: empirical law)
+
+    @property
+    def sigma_p(self) -> float:
+        """The position module's report [m]."""
+        return float(np.sqrt(self.true_cov[0]))
+
+    @property
+    def sigma_v(self) -> float:
+        """The velocity module's report [m/s]."""
+        return float(np.sqrt(self.true_cov[2]))
+
+    @property
+    def rho(self) -> float:
+        """The true correlation of (e_p, e_v)."""
+        return correlation(self.true_cov)
+
+    @property
+    def filter_rho(self) -> float | None:
+        """The correlation in the filter's P_k (None: no filter)."""
+        return None if self.filter_cov is None else correlation(self.filter_cov)
+
+
+@dataclass(frozen=True)
+class PipelineStep:
+    """A section 11 obstacle at one step, beside its `ObstacleStep`, in world coordinates.
+
+    `estimate_cov` is the world covariance of the published position reports round the
+    estimate (the lane-frame diag(sigma_p along^2, sigma_p across^2) turned; rank 1, a
+    segment along the lane, when the across axis is exact). The reports are the true
+    marginals, so it is the true position law too: what they leave out is in `axes`.
+    """
+
+    pipeline: str  # injected | difference | kalman
+    regime: str  # the name of the regime in force
+    detection: Pair | None  # this step's detection in the world (None: injected errors)
+    estimate_cov: Cov  # (xx, xy, yy) [m^2]
+    axes: tuple[AxisLawStep | None, AxisLawStep | None]  # along, across (None: exact)
+
+    @property
+    def estimate_rank(self) -> int:
+        """The lane axes with errors: the region's degrees of freedom."""
+        return sum(a is not None for a in self.axes)
+
+
+@dataclass(frozen=True)
+class RegimeSwitch:
+    """Obstacle `obstacle` (0-based) enters regime `name` at step `step`."""
+
+    step: int
+    obstacle: int
+    previous: str
+    name: str
+    changes: tuple[str, ...]  # "sigma_z along 0.3 -> 0.6 m", one per changed value
+
+    @property
+    def text(self) -> str:
+        what = f" ({', '.join(self.changes)})" if self.changes else ""
+        return f"obstacle {self.obstacle + 1}: regime {self.previous} -> {self.name}{what}"
+
+
+def regime_switches(scene: Scene) -> tuple[RegimeSwitch, ...]:
+    """Every obstacle's regime switches, by step then obstacle, with what each changes."""
+    out = []
+    for i, o in enumerate(scene.obstacles):
+        for r in o.regimes:
+            before, after = o.values_at(r.from_step - 1), o.values_at(r.from_step)
+            changes = []
+            for key in REGIME_VALUES:
+                old, new = getattr(before, key), getattr(after, key)
+                if old is None or new is None:
+                    continue
+                for a, axis in enumerate(("along", "across")):
+                    if old[a] != new[a]:
+                        unit = f" {REGIME_UNITS[key]}" if REGIME_UNITS[key] else ""
+                        changes.append(f"{key} {axis} {old[a]:g} -> {new[a]:g}{unit}")
+            out.append(RegimeSwitch(r.from_step, i, before.name, after.name, tuple(changes)))
+    return tuple(sorted(out, key=lambda x: (x.step, x.obstacle)))
 
 
 @dataclass(frozen=True)
@@ -160,8 +267,10 @@ class SceneTrialReplay:
 
     Attributes:
         start_offset, speed: Each obstacle's start offset along its lane [m] and speed
-            [m/s], the trial's draws.
+            [m/s], the trial's draws (an accelerating obstacle's initial speed).
         crossings, lanes: Each obstacle's crossing point and lane direction in the world.
+        pipelines: Whether the scene is section 11's (its steps carry `PipelineStep`s).
+        switches: The regime switches of every obstacle, by step.
     """
 
     config: SceneTrialConfig
@@ -171,6 +280,8 @@ class SceneTrialReplay:
     crossings: tuple[Pair, ...]
     lanes: tuple[Pair, ...]
     runs: dict[str, SceneTrialRun] = field(default_factory=dict)
+    pipelines: bool = False
+    switches: tuple[RegimeSwitch, ...] = ()
 
     index = property(lambda self: self.config.index)
     seed = property(lambda self: self.config.seed)
@@ -239,11 +350,34 @@ def world_covariance(lane: Pair, var_along: float, var_across: float):
     return float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
 
 
-class _Recorder:
-    """The `on_step` of one interface's run: a `SceneStepRecord` per step."""
+def _cov(c) -> Cov:
+    c = np.asarray(c, dtype=float)
+    return float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
 
-    def __init__(self, replay: SceneTrialReplay, run: SceneTrialRun) -> None:
+
+def _axis_law(model, k: int, tau: float, law) -> AxisLawStep:
+    """One axis's reports, true law, filter P and assumed covariance at step k (an axis of
+    section 10's injected errors beside a pipeline: its one law at every step)."""
+    if isinstance(law, GaussianPrediction):
+        assumed = _cov(model.interface_at(k).assumed_covariance(tau))
+    else:
+        assumed = NO_COVARIANCE
+    schedule = model.schedule
+    if schedule is None:
+        e = model.law
+        cpv = e.rho * e.sigma_p * e.sigma_v
+        return AxisLawStep((e.sigma_p**2, cpv, e.sigma_v**2), None, assumed)
+    p = None if schedule.filter_covariance is None else _cov(schedule.filter_covariance[k])
+    return AxisLawStep(true_cov=_cov(schedule.covariance[k]), filter_cov=p, assumed_cov=assumed)
+
+
+class _Recorder:
+    """The `on_step` of one interface's run: a `SceneStepRecord` per step (with its rule's
+    section 11 numbers, `PipelineStep`, when the scene has pipelines)."""
+
+    def __init__(self, replay: SceneTrialReplay, run: SceneTrialRun, rule=None) -> None:
         self.replay, self.run = replay, run
+        self.rule = rule if rule is not None and rule.has_pipelines else None
         robot = replay.scene.robot
         self.d = robot.direction
         # the route's offset to the left of the origin: the route is u d + v0 n
@@ -254,28 +388,60 @@ class _Recorder:
         u, (d0, d1), v0 = _first(u), self.d, self.v0
         return (u * d0 - v0 * d1, u * d1 + v0 * d0)
 
+    def pipeline_step(self, step: SceneStep, i: int, plan, tau: float) -> PipelineStep:
+        """Obstacle i's section 11 numbers at this step."""
+        r, k = self.replay, step.k
+        point, lane = r.crossings[i], r.lanes[i]
+        models = self.rule.axes[i]
+        laws = (plan.along, plan.across)
+        axes = tuple(
+            None if m is None else _axis_law(m, k, tau, law)
+            for m, law in zip(models, laws, strict=True)
+        )
+        detection = None
+        if step.detections and step.detections[i][0] is not None:
+            za, zc = (0.0 if z is None else _first(z) for z in step.detections[i])
+            detection = _world(point, lane, za, zc)
+        var = [0.0 if a is None else a.true_cov[0] for a in axes]  # the reports' squares
+        return PipelineStep(
+            pipeline=r.scene.obstacles[i].pipeline,
+            regime=r.scene.obstacles[i].values_at(k).name,
+            detection=detection,
+            estimate_cov=world_covariance(lane, var[0], var[1]),
+            axes=axes,
+        )
+
     def __call__(self, step: SceneStep) -> None:
         r = self.replay
         obstacles = []
         for i, plan in enumerate(step.plan.obstacles):
             point, lane = r.crossings[i], r.lanes[i]
-            v = r.speed[i]
+            # the truth's velocity (an accelerating obstacle's changes) and across offset
+            truth = step.truth[i] if step.truth else (None, r.speed[i], None, None)
+            v = _first(truth[1])
+            velocity = (v * lane[0], v * lane[1])
+            if truth[3] is not None:  # it leaves its lane
+                vc_true = _first(truth[3])
+                velocity = (velocity[0] - vc_true * lane[1], velocity[1] + vc_true * lane[0])
+            across_true = 0.0 if truth[2] is None else _first(truth[2])
             e_pa, e_va, e_pc, e_vc = (np.nan if e is None else _first(e) for e in step.errors[i])
             pa, va, pc, vc = (0.0 if e is None else _first(e) for e in step.estimates[i])
             along = _law(plan.along, np.shape(plan.along.mean))
             across = _law(plan.across, np.shape(plan.along.mean))
             offset = float(step.offset[0, i])
             region = _region(plan.along, plan.across, along[1], across[1])
+            tau = _first(plan.tau)
+            pipeline = None if self.rule is None else self.pipeline_step(step, i, plan, tau)
             obstacles.append(
                 ObstacleStep(
-                    position=_world(point, lane, offset, 0.0),
-                    velocity=(v * lane[0], v * lane[1]),
+                    position=_world(point, lane, offset, across_true),
+                    velocity=velocity,
                     position_after=_world(point, lane, float(step.offset_after[0, i]), 0.0),
                     estimate=_world(point, lane, pa, pc),
                     estimate_velocity=(va * lane[0] - vc * lane[1], va * lane[1] + vc * lane[0]),
                     offset=offset,
                     errors=(e_pa, e_va, e_pc, e_vc),
-                    tau=_first(plan.tau),
+                    tau=tau,
                     along=along,
                     across=across,
                     predicted=_world(point, lane, along[0], across[0]),
@@ -287,6 +453,7 @@ class _Recorder:
                     committed=bool(plan.committed[0]),
                     collided=bool(step.collided[0, i]),
                     swept_collided=bool(step.swept_collided[0, i]),
+                    pipeline=pipeline,
                 )
             )
         self.run.steps.append(
@@ -317,13 +484,16 @@ def replay_scene_trial(config: SceneTrialConfig) -> SceneTrialReplay:
         speed=tuple(float(x) for x in draws.speed[0]),
         crossings=tuple(crossing_point(scene, i) for i in range(n)),
         lanes=tuple(lane_direction(scene, i) for i in range(n)),
+        switches=regime_switches(scene),
     )
     model = SceneModel.of(config.engine_model())
     for name in config.interfaces:
         condition = Condition(config.rho, name, config.alpha)
         rule = scene_rule(condition, scene, model, config.combine)
+        replay.pipelines = rule.has_pipelines
         run = SceneTrialRun(interface=rule.axes[0][0].interface.name)
-        run.outcome = run_scene_world_trial(draws, rule, scene, on_step=_Recorder(replay, run))
+        on_step = _Recorder(replay, run, rule)
+        run.outcome = run_scene_world_trial(draws, rule, scene, on_step=on_step)
         replay.runs[run.interface] = run
     return replay
 
@@ -361,8 +531,30 @@ def step_row(s: SceneStepRecord) -> dict:
                 "committed": o.committed,
                 "collided": o.collided,
                 "swept_collided": o.swept_collided,
+                **({} if o.pipeline is None else {"pipeline": pipeline_row(o.pipeline)}),
             }
             for o in s.obstacles
+        ],
+    }
+
+
+def pipeline_row(p: PipelineStep) -> dict:
+    """A section 11 obstacle's step as the JSON writes it: regime, detection, per axis the
+    reports, the true and the filter's correlation (None: no filter; an exact axis None)."""
+    return {
+        "pipeline": p.pipeline,
+        "regime": p.regime,
+        "detection": None if p.detection is None else list(p.detection),
+        "axes": [
+            None
+            if a is None
+            else {
+                "sigma_p": a.sigma_p,
+                "sigma_v": a.sigma_v,
+                "rho": a.rho,
+                "filter_rho": a.filter_rho,
+            }
+            for a in p.axes
         ],
     }
 

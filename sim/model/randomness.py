@@ -39,6 +39,7 @@ class Stream(IntEnum):
     COMMON_ERROR = 15  # the robot's localisation error (route frame), keyed by block
     COMMON_PAST = 16  # that error before step 0 (a difference window's), keyed by block
     PIPELINE_CALIBRATION = 17  # extra calibration normals, keyed by (obstacle, axis, regime)
+    PIPELINE_OPENLOOP = 18  # a pipeline's open-loop runs, keyed by (obstacle, axis, purpose)
 
 
 def generator(seed: int, stream: Stream, *key: int) -> np.random.Generator:

@@ -1,8 +1,8 @@
 """Colours of every recording, each with one meaning.
 
 Two families that never share a hue: the *interfaces*, spread over the hues the states
-leave free (lime, teal, blue, indigo, purple, pink: neighbours at least 30 degrees apart
-and of different lightness), and the *states and events*: go green (committed, a pale
+leave free (lime, teal, sky, blue, indigo, purple, pink: neighbours apart in hue or in
+lightness), and the *states and events*: go green (committed, a pale
 green: it goes whatever the risk), stop red, timed out orange, arrived grey, and a
 collision a yellow cross on a black outline (a shape as well as a colour, never red).
 Truth is white, the obstacle's estimate grey, the conflict zone a neutral dark grey.
@@ -26,6 +26,7 @@ INTERFACE_COLORS: dict[str, RGB] = {
     "robust": (150, 130, 255),  # indigo
     "conformal": (150, 230, 70),  # lime
     "budget": (205, 110, 255),  # purple
+    "tracker": (150, 215, 255),  # sky: lighter than blue and teal, between them
 }
 COLOR_WORDS = {  # for the keys
     "independence": "pink",
@@ -34,6 +35,7 @@ COLOR_WORDS = {  # for the keys
     "robust": "indigo",
     "conformal": "lime",
     "budget": "purple",
+    "tracker": "sky",
 }
 FALLBACK_COLORS: list[RGB] = [(255, 175, 220), (200, 220, 255), (230, 200, 255)]
 

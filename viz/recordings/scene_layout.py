@@ -6,6 +6,17 @@
     | this step's values | risk (tabs)           | decision chart          |
     +--------------------+-----------------------+-------------------------+
 
+and for a scene with pipelines (SPEC section 11) an error plane and a covariance plot
+per obstacle and lane axis with errors (tabs when there are several) take the key's
+place, and the key joins this step's values as tabs:
+
+    +--------------------------+----------------+---------------------------+
+    | world (route frame)      | errors (e_p,   | sigma_p, sigma_v, rho     |
+    |                          | e_v) (tabs)    | per step (tabs)           |
+    +--------------------------+-----+---------+-----------------------------+
+    | this step | key | plots | log  | risk (tabs)   | decision chart        |
+    +--------------------------------+---------------+-----------------------+
+
 The world is drawn in the route's frame: x along the route, y to its left, both in metres
 (for a route along +x, as every built-in scene's, that is the world's own frame). Labels
 are placed at the smallest window the layout is made for, 1280 x 720 (trial_scene), so
@@ -25,6 +36,7 @@ from viz.recordings.rerun_io import entity_name
 from viz.recordings.trial_layout import key_tabs, spatial_view
 from viz.recordings.trial_scene import (
     CHART_AXIS_PX,
+    ELLIPSE_SCALE,
     LANE_BAR_PX,
     LANE_GAP_PX,
     LANE_LABEL_PX,
@@ -38,6 +50,66 @@ WORLD_SHARE = 0.64  # of the width, in the top row (the key: the rest)
 VALUES_SHARE, RISK_SHARE = 0.36, 0.30  # of the width, in the bottom row (the chart: the rest)
 MAX_HALF_HEIGHT = 3.0  # the world view shows at most this far either side of the route [m]
 MARGIN = 0.8  # beyond the route's ends [m]
+
+
+@dataclass(frozen=True)
+class Shares:
+    """The layout's shares of the window: the top row's height; of the width, the world,
+    the error planes and the covariance plots in the top row (the key: the rest), the
+    values and the risk in the bottom row (the decision chart: the rest)."""
+
+    top: float = TOP_SHARE
+    world: float = WORLD_SHARE
+    errors: float = 0.0
+    covariance: float = 0.0
+    values: float = VALUES_SHARE
+    risk: float = RISK_SHARE
+
+    @property
+    def keys(self) -> float:
+        return 1.0 - self.world - self.errors - self.covariance
+
+    @property
+    def chart(self) -> float:
+        return 1.0 - self.values - self.risk
+
+
+SCENE_SHARES = Shares()  # section 10
+PIPELINE_SHARES = Shares(top=0.52, world=0.42, errors=0.25, covariance=0.33)
+
+
+SERIES_TITLE = "sigma_p white, sigma_v grey, rho cyan"
+
+
+def shares_of(replay) -> Shares:
+    return PIPELINE_SHARES if replay.pipelines else SCENE_SHARES
+
+
+@dataclass(frozen=True)
+class ErrorPlane:
+    """One lane axis of one obstacle in the (e_p, e_v) plane: its entity key, bounds and
+    scale.
+
+    Attributes:
+        obstacle, axis: The obstacle (0-based) and its lane axis (0 along, 1 across).
+        key: The entity part, the obstacle counted from 1 ("1"), "/across" after it for
+            the across-lane axis ("1/across").
+        box: Half-extents (e_p [m], e_v [m/s]) of the data area.
+        series: The covariance plot's y range (sigmas [m, m/s] and correlations).
+    """
+
+    obstacle: int
+    axis: int
+    key: str
+    x: tuple[float, float]
+    y: tuple[float, float]
+    ppu: float
+    box: tuple[float, float]
+    series: tuple[float, float]
+
+    @property
+    def title(self) -> str:
+        return f"{self.obstacle + 1}" + (" across" if self.axis else "")
 
 
 def to_view(replay, xy) -> np.ndarray:
@@ -69,10 +141,76 @@ class SceneView:
     chart_ppu: float
     lane_pitch: float
     lane_bar: float
+    planes: tuple[ErrorPlane, ...] = ()
 
     @classmethod
     def of(cls, replay) -> SceneView:
-        return cls(**_world_bounds(replay), **_chart_bounds(replay))
+        return cls(**_world_bounds(replay), **_chart_bounds(replay), planes=error_planes(replay))
+
+
+def plane_steps(replay, plane: ErrorPlane) -> list:
+    """The plane's axis (`sim.experiments.scene_trial.AxisLawStep`) at every step of the
+    longest run (the true law, reports and filter are the same in every run)."""
+    longest = max(replay.runs.values(), key=lambda run: len(run.steps))
+    return [s.obstacles[plane.obstacle].pipeline.axes[plane.axis] for s in longest.steps]
+
+
+def _half_extent(cov) -> np.ndarray:
+    """(e_p, e_v) half-extents of the 95% ellipses of (n, 3) covariances (pp, pv, vv)."""
+    c = np.asarray(cov, dtype=float).reshape(-1, 3)
+    c = c[np.isfinite(c).all(axis=1)]
+    return ELLIPSE_SCALE * np.sqrt(np.maximum(c[:, [0, 2]], 0.0))
+
+
+def error_planes(replay) -> tuple[ErrorPlane, ...]:
+    """A plane per obstacle and lane axis with errors, in the scene's order (none in a
+    section 10 scene): its bounds hold every step's ellipses and error samples."""
+    if not replay.pipelines:
+        return ()
+    longest = max(replay.runs.values(), key=lambda run: len(run.steps))
+    first = longest.steps[0].obstacles
+    px = view_px(PIPELINE_SHARES.errors, PIPELINE_SHARES.top)
+    planes = []
+    for i, o in enumerate(first):
+        for a, axis in enumerate(o.pipeline.axes):
+            if axis is None:
+                continue
+            key = f"{i + 1}" + ("/across" if a else "")
+            laws = [s.obstacles[i].pipeline.axes[a] for s in longest.steps]
+            covs = [law.true_cov for law in laws] + [
+                (law.sigma_p**2, 0.0, law.sigma_v**2) for law in laws
+            ]
+            covs += [law.filter_cov for law in laws if law.filter_cov is not None]
+            covs += [
+                s.obstacles[i].pipeline.axes[a].assumed_cov
+                for run in replay.runs.values()
+                for s in run.steps
+            ]
+            samples = np.array([s.obstacles[i].errors[2 * a : 2 * a + 2] for s in longest.steps])
+            extent = np.max(np.vstack([_half_extent(covs), np.abs(samples)]), axis=0) * 1.05
+            ex, ey = float(extent[0]), float(extent[1])
+            x_range, y_range = (-ex, ex), (-ey, ey)
+            for _ in range(2):  # tick labels left of and below the data box take pixels
+                ppu = fit(px, x_range, y_range)
+                x_range = (-ex - 46.0 / ppu, ex + 6.0 / ppu)
+                y_range = (-ey - 50.0 / ppu, ey + 22.0 / ppu)
+            values = [v for law in laws for v in (law.sigma_p, law.sigma_v, law.rho)]
+            values += [
+                v
+                for law in laws
+                if law.filter_cov is not None
+                for v in (np.sqrt(law.filter_cov[0]), np.sqrt(law.filter_cov[2]), law.filter_rho)
+            ]
+            lo, hi = min(0.0, min(values)), max(values)
+            pad = 0.08 * (hi - lo) + 1e-3
+            planes.append(
+                ErrorPlane(
+                    obstacle=i, axis=a, key=key, x=x_range, y=y_range,
+                    ppu=fit(px, x_range, y_range), box=(ex, ey),
+                    series=(float(lo - pad), float(hi + pad)),
+                )
+            )  # fmt: skip
+    return tuple(planes)
 
 
 def _world_bounds(replay) -> dict:
@@ -92,7 +230,8 @@ def _world_bounds(replay) -> dict:
     hi = min(max(ys) + 0.5, route_y + MAX_HALF_HEIGHT)
     lo -= 0.55  # the x tick labels and the collision notes below the data
     x_range = (u0 - MARGIN, u1 + MARGIN)
-    px = view_px(WORLD_SHARE, TOP_SHARE)
+    shares = shares_of(replay)
+    px = view_px(shares.world, shares.top)
     return {
         "world_x": x_range,
         "world_y": (lo, hi),
@@ -103,7 +242,8 @@ def _world_bounds(replay) -> dict:
 
 def _chart_bounds(replay) -> dict:
     longest = max(len(run.steps) for run in replay.runs.values())
-    px = view_px(1.0 - VALUES_SHARE - RISK_SHARE, 1.0 - TOP_SHARE)
+    shares = shares_of(replay)
+    px = view_px(shares.chart, 1.0 - shares.top)
     x_range = (-1.5, longest + 2.5)
     ppu = px[0] / (x_range[1] - x_range[0])
     pitch = (LANE_BAR_PX + LANE_LABEL_PX + LANE_GAP_PX) / ppu
@@ -118,9 +258,15 @@ def _chart_bounds(replay) -> dict:
     }
 
 
+def rho_text(replay) -> str:
+    """ ", rho +0.9", or nothing when every obstacle has a pipeline (--rho does not apply)."""
+    injected = any(o.pipeline == "injected" for o in replay.scene.obstacles)
+    return f", rho {replay.rho:+g}" if injected else ""
+
+
 def world_title(replay, outcomes: dict) -> str:
     """What differs between the interfaces: who hits which obstacle, timeouts, stop steps."""
-    head = f"{replay.scene.name} trial {replay.index}, rho {replay.rho:+g}"
+    head = f"{replay.scene.name} trial {replay.index}" + rho_text(replay)
     parts = []
     hits = [f"{n} hits {o['first_obstacle_hit']}" for n, o in outcomes.items() if o["collided"]]
     if len(hits) > 2:
@@ -146,15 +292,94 @@ def scene_blueprint(replay, view: SceneView, outcomes: dict) -> rrb.Blueprint:
     decisions = spatial_view("decisions", "decisions per step", view.chart_x, view.chart_y)
     keys = key_tabs()
     values = rrb.TextDocumentView(origin="/values", name="this step")
-    top = rrb.Horizontal(world, keys, column_shares=[WORLD_SHARE, 1.0 - WORLD_SHARE])
-    rest = 1.0 - VALUES_SHARE - RISK_SHARE
+    shares = shares_of(replay)
+    if view.planes:
+        planes = _one_or_tabs([_plane_view(replay, p) for p in view.planes])
+        one = len(view.planes) == 1  # a tab's name is short; the key names the colours
+        series = _one_or_tabs(
+            [
+                _series_view(replay, view, p, SERIES_TITLE if one else f"{p.title}: sigma, rho")
+                for p in view.planes
+            ]
+        )
+        top = rrb.Horizontal(
+            world, planes, series, column_shares=[shares.world, shares.errors, shares.covariance]
+        )
+        values = rrb.Tabs(values, *keys.contents, active_tab=0)
+    else:
+        top = rrb.Horizontal(world, keys, column_shares=[shares.world, shares.keys])
     bottom = rrb.Horizontal(
-        values, _risk_tabs(replay), decisions, column_shares=[VALUES_SHARE, RISK_SHARE, rest]
-    )
+        values, _risk_tabs(replay), decisions,
+        column_shares=[shares.values, shares.risk, shares.chart],
+    )  # fmt: skip
     return rrb.Blueprint(
-        rrb.Vertical(top, bottom, row_shares=[TOP_SHARE, 1.0 - TOP_SHARE]),
+        rrb.Vertical(top, bottom, row_shares=[shares.top, 1.0 - shares.top]),
         rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
         collapse_panels=True,
+    )
+
+
+def _one_or_tabs(views: list):
+    return views[0] if len(views) == 1 else rrb.Tabs(*views, active_tab=0)
+
+
+def plane_contents(replay, plane: ErrorPlane) -> list[str]:
+    """The entities of one error plane: its axes, the true law, the reports, each
+    interface's covariance, the samples (exact paths: the view shows this plane only)."""
+    k = plane.key
+    names = [entity_name(n) for n, run in replay.runs.items() if composes(run, plane)]
+    parts = ["axes", "reported", *(f"{e}/covariance" for e in names)]
+    parts += ["true_covariance", "history", "sample"]
+    return [f"+ /errors/{part}/{k}" for part in parts] + [f"+ /errors/true_covariance/{k}/edge"]
+
+
+def shown_switches(replay) -> list:
+    """The regime switches within the recording's steps (the longest run's)."""
+    longest = max(len(run.steps) for run in replay.runs.values())
+    return [s for s in replay.switches if s.step < longest]
+
+
+def composes(run, plane: ErrorPlane) -> bool:
+    """Whether the run's interface composes an (e_p, e_v) covariance on the plane's axis at
+    some step (an empirical law, conformal's, composes none)."""
+    return any(
+        np.isfinite(s.obstacles[plane.obstacle].pipeline.axes[plane.axis].assumed_cov).all()
+        for s in run.steps
+    )
+
+
+def _plane_view(replay, plane: ErrorPlane) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(
+        origin="/",
+        contents=plane_contents(replay, plane),
+        name=f"errors {plane.title} (e_p, e_v), 95%",
+        # the plane is flipped to y up: its bounds in the view's own frame, y down
+        visual_bounds=rrb.VisualBounds2D(x_range=list(plane.x), y_range=[-plane.y[1], -plane.y[0]]),
+    )
+
+
+def _series_view(replay, view: SceneView, plane: ErrorPlane, name: str) -> rrb.TimeSeriesView:
+    """sigma_p, sigma_v and rho of the true law (lines) and of the filter's P (points),
+    and the obstacle's regime switches."""
+    longest = max(len(run.steps) for run in replay.runs.values())
+    k = plane.key
+    contents = [f"+ /covariance/{k}/**"]
+    if any(s.obstacle == plane.obstacle for s in shown_switches(replay)):
+        contents.append(f"+ /covariance/regime/{plane.obstacle + 1}/**")
+    if any(p.obstacle == plane.obstacle and p.axis for p in view.planes) and not plane.axis:
+        contents.append(f"- /covariance/{k}/across/**")  # the across axis has a tab of its own
+    return rrb.TimeSeriesView(
+        origin="/covariance",
+        contents=contents,
+        name=name,
+        axis_y=rrb.ScalarAxis(range=plane.series, zoom_lock=False),
+        plot_legend=rrb.PlotLegend(visible=False),
+        axis_x=rrb.TimeAxis(
+            view_range=rrb.TimeRange(
+                start=rrb.TimeRangeBoundary.absolute(seq=0),
+                end=rrb.TimeRangeBoundary.absolute(seq=longest + 1),
+            )
+        ),
     )
 
 
@@ -164,13 +389,18 @@ def _risk_tabs(replay) -> rrb.Tabs:
     combined = ["+ /risk/alpha"] + [f"+ /risk/{e}" for e in names]
     collided = [entity_name(n) for n, o in replay.outcomes().items() if o["collided"]]
     combined += [f"+ /risk/{e}/collision" for e in collided]
+    switches = sorted({s.obstacle + 1 for s in shown_switches(replay)})
+    combined += [f"+ /risk/regime/{i}/**" for i in switches]
     tabs = [
         _risk_view(replay, "all", ["/risk/**"]),
         _risk_view(replay, "risk", combined),
     ]
     for i in range(1, replay.scene.n_obstacles + 1):
+        regime = [f"+ /risk/regime/{i}/**"] if i in switches else []
         tabs.append(
-            _risk_view(replay, f"q{i}", ["+ /risk/alpha"] + [f"+ /risk/{e}/{i}" for e in names])
+            _risk_view(
+                replay, f"q{i}", ["+ /risk/alpha"] + [f"+ /risk/{e}/{i}" for e in names] + regime
+            )
         )
     return rrb.Tabs(*tabs, active_tab=0)
 

@@ -16,6 +16,7 @@ import rerun as rr
 from viz.recordings import marks
 from viz.recordings.palette import COLLISION, STATE_COLORS, STATES, color_word, interface_color
 from viz.recordings.rerun_io import entity_name, step_index
+from viz.recordings.scene_layout import rho_text
 from viz.recordings.trial_decisions import _segments, lane_geometry, run_states
 from viz.recordings.trial_scene import LANE_LABEL_PX, RISK_FLOOR
 from viz.recordings.trial_values import log_decisions
@@ -98,7 +99,31 @@ def step_table(replay, k: int, states: dict) -> str:
                 f"{o.estimate[0]:+.2f}, {o.estimate[1]:+.2f} | "
                 f"{o.estimate_velocity[0]:+.2f}, {o.estimate_velocity[1]:+.2f} |"
             )
+        if replay.pipelines:
+            rows += ["", *pipeline_table(longest.steps[k].obstacles)]
     return head + "\n\n" + "\n".join(rows) + "\n"
+
+
+def pipeline_table(obstacles) -> list[str]:
+    """A section 11 step's rows per obstacle axis with errors: its pipeline and regime, the
+    detection, the reports, the true correlation and the filter's (of its P)."""
+    rows = [
+        "| obstacle | regime | detection [m] | sigma_p, sigma_v | rho (of P) |",
+        "|---|---|---|---|---|",
+    ]
+    for i, o in enumerate(obstacles, start=1):
+        p = o.pipeline
+        z = "" if p.detection is None else f"{p.detection[0]:+.2f}, {p.detection[1]:+.2f}"
+        for a, law in enumerate(p.axes):
+            if law is None:
+                continue
+            name = f"{i} {p.pipeline}" + (" across" if a else "")
+            filt = "" if law.filter_rho is None else f" ({law.filter_rho:+.2f})"
+            rows.append(
+                f"| {name} | {p.regime} | {z if a == 0 else ''} | "
+                f"{law.sigma_p:.3f}, {law.sigma_v:.3f} | {law.rho:+.2f}{filt} |"
+            )
+    return rows
 
 
 def decision_line(name: str, s, alpha: float) -> tuple[str, str]:
@@ -205,9 +230,10 @@ def key_markdown(replay) -> str:
     """The key's first tab: the trial, the world and its marks, the colours."""
     robot = replay.scene.robot
     colours = ", ".join(f"{n} {color_word(n)}" for n in replay.runs)
-    head = f"Scene {replay.scene.name}, trial {replay.index}: rho {replay.rho:+g}"
+    rho = rho_text(replay)
+    head = f"Scene {replay.scene.name}, trial {replay.index}: {rho[2:] + ', ' if rho else ''}"
     return f"""\
-#### {head}, alpha {replay.alpha:g}, seed {replay.seed}
+#### {head}alpha {replay.alpha:g}, seed {replay.seed}
 
 One world (obstacles, estimates, error draws) under every interface; only the interface
 differs. Steps of {robot.dt:g} s on the `step` timeline; **this step** (bottom left) lists
@@ -240,6 +266,25 @@ cross stays on that robot.
 
 **Colours.** {colours}. Green, pale green, red, orange, grey mean only go, committed,
 stop, timed out, arrived; a yellow cross is a collision; white is the truth.
+{pipeline_key_markdown(replay) if replay.pipelines else ""}"""
+
+
+def pipeline_key_markdown(replay) -> str:
+    """The key's lines for a scene with pipelines (SPEC section 11)."""
+    regimes = any(o.regimes for o in replay.scene.obstacles)
+    regime = (
+        " Beside an obstacle with regimes: the regime in force; a switch is a line in **log**"
+        " and a sand vertical line on the risk and sigma plots."
+        if regimes
+        else ""
+    )
+    return f"""
+**Pipelines** (estimators fed with detections). Grey crosses: the obstacle's last
+detections, fading, the larger one this step's; grey outline round its estimate: the
+published reports' 95% region (a segment with a tick at each end, along the lane, when the
+across axis is exact). The reports are exact, so that is the true position law too: what
+they leave out is the dependence between the position and velocity errors, shown in the
+**errors** plane.{regime}
 """
 
 
@@ -264,4 +309,28 @@ interface, naming the obstacle of the highest q when it stops.
 
 The hover shows no logged values (click a mark for its numbers); its position readout is
 in the view's own frame, y down: read y with the sign flipped, or from **this step**.
+{pipeline_plots_markdown(replay) if replay.pipelines else ""}"""
+
+
+def pipeline_plots_markdown(replay) -> str:
+    """The plots' key for the error planes and the covariance plots (SPEC section 11)."""
+    kalman = any(o.pipeline == "kalman" for o in replay.scene.obstacles)
+    filt = (
+        " Points of the same colours: the Kalman filter's own P (sqrt P_pp, sqrt P_vv, its"
+        " correlation), on the lines when the filter's model is the truth's."
+        if kalman
+        else ""
+    )
+    return f"""
+**errors** (a tab per obstacle axis with errors): the (e_p, e_v) plane of the lane axis,
+95% ellipses (2 degrees of freedom) at the time cursor. White: the true joint law, tilted
+by the correlation the pipeline makes. Dashed grey: the published marginals
+diag(sigma_p^2, sigma_v^2), upright (no correlation). In each interface's colour: the
+covariance it composes at its horizon (none for conformal; one that knows the true law,
+the oracle's, lies under the white one). White dot: this step's error; grey dots: the
+ones before it (the errors are correlated across steps).
+
+**sigma, rho**: per step, lines for the true law: sigma_p [m] white, sigma_v [m/s] grey
+(the reports) and rho cyan.{filt} Sand vertical line: a regime switch. **this step** lists
+them with the regime and the detection ("rho (of P)": the true rho, the filter's).
 """

@@ -27,9 +27,11 @@ from 1):
     decision/<e>                go (1) / stop (0)
 
 and values (this step's numbers, a table), log (the decisions), outcome/<e>,
-decisions/... (the chart) and key, key_plots (scene_text). Rows are per step on `step`
-and `sim_time`, positions at the start of the step; one more row at the end holds where
-each run ended. Every number is read from the step records
+decisions/... (the chart) and key, key_plots (scene_text); a scene with pipelines (SPEC
+section 11) adds each obstacle's detections, its estimate's published region, an error
+plane and a covariance plot per obstacle axis, and its regime switches (scene_pipelines).
+Rows are per step on `step` and `sim_time`, positions at the start of the step; one more
+row at the end holds where each run ended. Every number is read from the step records
 (`sim.experiments.scene_trial`); nothing is predicted or decided here.
 """
 
@@ -43,6 +45,7 @@ import rerun as rr
 
 from estimators.plane import ellipse_points
 from viz.recordings import marks
+from viz.recordings import scene_pipelines as sp
 from viz.recordings import world_marks as wm
 from viz.recordings.palette import ALPHA, COLLISION, TRUTH, interface_color, packed
 from viz.recordings.rerun_io import (
@@ -93,11 +96,18 @@ def _log_scene_trial(log, replay, view: SceneView, outcomes: dict) -> None:
     longest = max(replay.runs.values(), key=lambda run: len(run.steps))
     steps, t = run_rows(longest, replay.dt, end=True)
     n = len(longest.steps)
-    for parent in ("world", "decisions"):
+    for parent in ("world", "errors", "decisions") if view.planes else ("world", "decisions"):
         log.send_columns(parent, *flip_y_columns(steps, t))
     log_scene_static(log, replay, view)
     for i in range(replay.scene.n_obstacles):
         _log_obstacle(log, replay, view, longest, i)
+        if replay.pipelines:
+            sp.log_pipeline_world(log, replay, view, longest, i)
+    for plane in view.planes:
+        sp.log_error_plane(log, replay, plane)
+        sp.log_covariance_series(log, replay, plane)
+    if replay.pipelines:
+        sp.log_regime_switches(log, replay, view)
     log.send_columns(
         "risk/alpha",
         indexes=step_index(steps[:n], t[:n]),
