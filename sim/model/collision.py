@@ -80,6 +80,10 @@ def _quadratic_inside_intervals(start, end, b, half_width):
     """
     c, e, b = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (start, end, b)))
     w = float(half_width)
+    if not b.any():  # a straight axis (a lane along it, or at rest across): its chord
+        lo, hi = _inside_interval(start, end, w)
+        never = np.full(c.shape, 2.0), np.full(c.shape, -1.0)
+        return lo, hi, *never, np.ones(c.shape, dtype=bool)
     linear = np.abs(b) <= _NEGLIGIBLE * (np.abs(c) + np.abs(e) + w)
     # Scale by a power of two (exact) so every coefficient is below 1 in magnitude: no
     # overflow in B^2 - 4 A K, and the roots are at most ~2^54 (A is not negligible).

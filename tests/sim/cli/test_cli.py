@@ -185,7 +185,7 @@ def _interfaces_of(command: str, out: str) -> list[str]:
 def test_all_is_every_registered_interface_and_paper_the_papers_four(command, capsys, cli_here):
     """`all` is the registry, in every command (budget at its documented bound 0.5);
     `paper` is the paper's four; both are named in --help."""
-    every = [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items()]
+    every = [f"{k}:0.5" if c.takes_parameter else k for k, c in INTERFACES.items() if c.in_all]
     for word, expected in (("all", every), ("paper", list(PAPER_INTERFACES))):
         status, out, err = cli_here(
             command, *SMALL[command], "--interface", word, "--format", "json"

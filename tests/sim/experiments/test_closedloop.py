@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from estimators import GaussianErrorLaw, GaussianPrediction, available_interfaces
+from estimators.interfaces import INTERFACES as REGISTRY
 from planners import CrossingController, conflict_risk, time_to_crossing
 from sim.engines import EngineModel, run_batch, run_world_batch, step_rule
 from sim.engines.world import run_world_trials
@@ -52,7 +53,11 @@ def assert_same(a: TrialOutcomes, b: TrialOutcomes, what=""):
 # ----------------------------------------------------------------------------- engines agree
 
 # Every registered interface (a parameterised one with parameter 0.5).
-INTERFACES = tuple(name.replace(":RB", ":0.5") for name in available_interfaces())
+INTERFACES = tuple(  # every interface of the crossing (tracker needs a Kalman pipeline)
+    name.replace(":RB", ":0.5")
+    for name in available_interfaces()
+    if REGISTRY[name.partition(":")[0]].in_all
+)
 # Obstacles fast enough to jump over the box within a step: swept-only collisions abound.
 FAST = dataclasses.replace(
     PAPER_SCENARIO,
