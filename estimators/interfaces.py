@@ -59,6 +59,7 @@ class Interface(ABC):
     needs: ClassVar[frozenset[str]] = frozenset()
     optional: ClassVar[frozenset[str]] = frozenset()  # evidence used when there is some
     in_all: ClassVar[bool] = True  # part of the word `all` (False: needs a tracking filter)
+    reads_reports: ClassVar[bool] = True  # False: its law comes from its evidence alone
 
     def __init__(self, reports: MarginalReport) -> None:
         self.reports = reports
@@ -153,6 +154,7 @@ class Empirical(Interface):
     """Sample covariance C of a calibration set: s^2 = C_pp + h^2 C_vv + 2 h C_pv."""
 
     kind = "empirical"
+    reads_reports = False
     needs = frozenset({"calibration_errors"})
 
     def __init__(self, reports: MarginalReport, calibration_errors: np.ndarray) -> None:
@@ -223,6 +225,7 @@ class Conformal(Interface):
     """
 
     kind = "conformal"
+    reads_reports = False
     needs = frozenset({"calibration_errors"})
     optional = frozenset({"motion_normals"})
 
@@ -292,6 +295,7 @@ class Tracker(Interface):
     """
 
     kind = "tracker"
+    reads_reports = False
     needs = frozenset({"filter_covariance"})
     in_all = False
 

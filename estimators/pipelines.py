@@ -381,6 +381,12 @@ class AxisSchedule:
             if not np.all(np.isfinite(tau) & (tau >= 0.0)):
                 raise ValueError("tau must be finite and >= 0")
             return np.zeros(tau.shape)
+        last = ahead[-1]
+        if ahead[0] == last and not np.any(ahead != last):  # constant ahead: the closed form
+            tau = np.asarray(tau, dtype=float)  # (the planner's horizons: finite, >= 0)
+            n = np.floor(tau / self.dt + STEP_SLACK)
+            f = np.maximum(tau - n * self.dt, 0.0)
+            return last * last * _motion_sum(n, f, self.dt) + last * last * f**4 / 4.0
         return motion_variance(tau, self.dt, ahead)
 
 

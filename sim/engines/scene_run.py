@@ -13,7 +13,7 @@ from functools import lru_cache, partial
 
 import numpy as np
 
-from estimators import Evidence, MarginalReport, make_interface
+from estimators import INTERFACES, Evidence, MarginalReport, make_interface
 from estimators.laws import TemporalDependence, make_error_law
 from estimators.pipelines import (
     AxisSchedule,
@@ -177,6 +177,7 @@ def pipeline_axis(
         laws = tuple(by_regime[j] for j in schedule.regime)
     calibration = {}
     interfaces, shared = [], {}
+    cls = INTERFACES[name.partition(":")[0]]
     sigma_p, sigma_v, rho = schedule.sigma_p, schedule.sigma_v, schedule.rho  # once, not per step
     for k in range(scene.robot.max_steps):
         j = int(schedule.regime[k])
@@ -186,7 +187,13 @@ def pipeline_axis(
         p = None if schedule.filter_covariance is None else schedule.filter_covariance[k]
         reports = MarginalReport(float(sigma_p[k]), float(sigma_v[k]))
         rho_k = float(rho[k])
-        ident = (reports, rho_k, j, None if p is None else tuple(p.ravel()))
+        # what the interface reads: steps that give it the same share one interface
+        ident = (
+            reports if cls.reads_reports else None,
+            rho_k if "rho" in cls.needs else None,
+            j if cls.needs & {"calibration_errors"} else None,
+            tuple(p.ravel()) if "filter_covariance" in cls.needs and p is not None else None,
+        )
         interface = shared.get(ident)
         if interface is None:
             evidence = Evidence(

@@ -110,6 +110,9 @@ def _quadratic_inside_intervals(start, end, b, half_width):
     hi1 = np.where(reaches, np.where(hole, l1, u2), -1.0)
     lo2 = np.where(reaches & hole, l2, 2.0)
     hi2 = np.where(reaches & hole, u2, -1.0)
+    if not linear.any():
+        lo1, hi1 = np.maximum(lo1, 0.0), np.minimum(hi1, 1.0)
+        return lo1, hi1, np.maximum(lo2, 0.0), np.minimum(hi2, 1.0), linear
     lin_lo, lin_hi = _inside_interval(start, end, w)
     lo1 = np.where(linear, lin_lo, np.maximum(lo1, 0.0))
     hi1 = np.where(linear, lin_hi, np.minimum(hi1, 1.0))
@@ -151,8 +154,11 @@ def swept_overlap_quadratic(
     start_inside = (np.abs(x_start) <= w) & (np.abs(y_start) <= w)
     end_inside = (np.abs(x_end) <= w) & (np.abs(y_end) <= w)
     quadratic = meet | start_inside | end_inside
+    straight = x_linear & y_linear
+    if not straight.any():
+        return quadratic
     linear = swept_overlap(x_start, x_end, y_start, y_end, w)
-    return np.where(x_linear & y_linear, linear, quadratic)
+    return np.where(straight, linear, quadratic)
 
 
 def may_overlap_in_step_quadratic(x_end, y_end, dx, dy, bx, by, half_width: float) -> np.ndarray:
