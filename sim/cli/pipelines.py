@@ -319,7 +319,7 @@ def cmd_pipelines(args) -> int:
     try:
         study = ps.run_pipelines(config, executor.submit, progress("pipelines", total))
         elapsed = time.perf_counter() - t0
-        emit_study(args, run, study, config, elapsed, workers, executor.submit)
+        emit_study(args, run, study, config, elapsed, workers)
     except BaseException:
         abandon(executor)
         raise
@@ -327,9 +327,8 @@ def cmd_pipelines(args) -> int:
     return 0
 
 
-def emit_study(args, run, study, config, elapsed: float, workers: int, submit) -> None:
-    """The rows on stdout and, with --out, the run directory (its recordings made by
-    `submit`'s workers while this process writes the rest)."""
+def emit_study(args, run, study, config, elapsed: float, workers: int) -> None:
+    """The rows on stdout and, with --out, the run directory."""
     planned = len(study.runs)
     ran = sum(r.ran for r in study.runs)
     log(f"pipelines: {ran} scene variants ({planned - ran} not run) of {config.trials} "
@@ -349,23 +348,22 @@ def emit_study(args, run, study, config, elapsed: float, workers: int, submit) -
         sys.stdout.write(to_table(rows, COLUMNS))
     if run is not None:
         t1 = time.perf_counter()
-        write_study(run, study, config, document, submit)
+        write_study(run, study, config, document)
         run.timing("pipelines", elapsed)
         run.timing("outputs", time.perf_counter() - t1)
         run.finish()
 
 
-def write_study(run, study, config, document: dict, submit) -> None:
+def write_study(run, study, config, document: dict) -> None:
     """results.json, pipelines.csv, openloop.csv, pipelines.md, trials.parquet, each
-    variant's scene file, the figures and the recordings (by `submit`'s workers)."""
+    variant's scene file, the figures and the recordings."""
     from sim.model.scenefile import scene_toml
     from viz.figures.pipelines import render_pipeline_figures
 
     for r in study.runs:
         if r.ran:
             run.write_text(scene_file(r), scene_toml(r.scene))
-    recordings = [(name, why, submit(record_trial, trial, run.file(name)))
-                  for name, why, trial in telling_trials(run, study, config)]  # fmt: skip
+    recordings = telling_trials(run, study, config)
     rows = document["rows"]
     run.write_text("results.json", to_json(document))
     run.write_text("pipelines.csv", to_csv(rows, lists="columns"))
@@ -373,8 +371,8 @@ def write_study(run, study, config, document: dict, submit) -> None:
     run.write_parquet("trials.parquet", ps.trials_table(study))
     for name, data in render_pipeline_figures(rows, document["openloop"]).items():
         run.write_bytes(f"figures/{name}", data)
-    for _, _, job in recordings:
-        job.result()
+    for name, _, trial in recordings:  # here: a worker forked from a process that has
+        record_trial(trial, run.file(name))  # recorded before cannot (the Rerun SDK)
     lines = [f"`{name}`: {why}" for name, why, _ in recordings]
     run.write_text("pipelines.md", summary_markdown(study, document, config, lines))
 
@@ -405,7 +403,7 @@ def telling_trials(run, study, config) -> list[tuple[str, str, object]]:
 
 
 def record_trial(trial, path) -> None:
-    """Replay one scene trial and write its recording to `path` (a worker's task)."""
+    """Replay one scene trial and write its recording to `path`."""
     from sim.experiments.scene_trial import replay_scene_trial
     from viz.recordings.scene_trial import record_scene_trial
 

@@ -293,7 +293,6 @@ FOOTER = b"RRF2FOOT"  # how a complete recording ends (then 4 bytes of version)
 
 def encode_recording(application_id: str, recording_id: str, chunks, blueprint) -> bytes:
     """The .rrd bytes of `chunks` and the layout `blueprint` (None: no layout)."""
-    rr.bindings.cleanup_if_forked_child()  # a worker forked from a process that recorded
     layout = None if blueprint is None else blueprint_chunks(blueprint, recording_id)
     # send_properties=False: no start time (a wall-clock value) in the file
     stream = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
