@@ -72,6 +72,22 @@ def _scenes_sentence(by, scenes, variant, first, combine, second="oracle") -> st
     return "; ".join(parts)
 
 
+def _resolved(by, scenes, variant, first, combine) -> bool | None:
+    """Whether `first` collides more than the oracle by over 2 standard errors of the
+    paired difference on every scene (None: not measured)."""
+    excess = [
+        (a["excess_over_oracle_per_10k"], a["excess_over_oracle_per_10k_se"])
+        for scene in scenes
+        if (a := by.get((scene, variant, first, combine))) is not None
+    ]
+    if not excess:
+        return None
+    return all(d > 2.0 * se for d, se in excess)
+
+
+NOT_RESOLVED = " (not resolved above 2 standard errors on every scene at this many trials)"
+
+
 def _reports(rows, variant) -> str:
     r = next((r for r in rows if r["pipeline"] == variant and r["status"] == "ran"), None)
     if r is None:
@@ -91,12 +107,18 @@ def headline(rows: list[dict], openloop: list[dict], config) -> list[str]:
     p = config.parameters()
     kalman = _scenes_sentence(by, scenes, "kalman", "independence", c0)
     if kalman:
+        resolved = _resolved(by, scenes, "kalman", "independence", c0)
+        claim = (
+            "A Kalman tracker's marginals do not compose."
+            if resolved
+            else ("Do a Kalman tracker's marginals compose?")
+        )
         out.append(
-            f"**A Kalman tracker's marginals do not compose.** With a constant-velocity "
+            f"**{claim}** With a constant-velocity "
             f"filter whose model is the truth's (sigma_z = {p.kalman_sigma_z:g} m, q = "
             f"{p.q:g} m/s^2; {_reports(rows, 'kalman')}), the independence interface, which "
             f"is what a planner composes from the published marginals, collides against the "
-            f"oracle (paired difference ± se): {kalman}."
+            f"oracle (paired difference ± se): {kalman}{'' if resolved else NOT_RESOLVED}."
         )
     tracker = []
     for variant, word in (("kalman", "matched"), ("mismatched", "mismatched")):
@@ -109,10 +131,14 @@ def headline(rows: list[dict], openloop: list[dict], config) -> list[str]:
     if tracker:
         matched = "; ".join(f"{s} {text}" for w, s, text in tracker if w == "matched")
         mismatched = "; ".join(f"{s} {text}" for w, s, text in tracker if w == "mismatched")
+        apart = _resolved(by, scenes, "mismatched", "tracker", c0)
         text = (
             "**The tracker interface (the filter's own P) is the oracle only when the filter "
             "is matched.**"
-        )
+            if apart and all(t["identical_to_oracle"] for scene in scenes
+                             if (t := by.get((scene, "kalman", "tracker", c0))) is not None)
+            else "**The tracker interface (the filter's own P) against the oracle.**"
+        )  # fmt: skip
         if matched:
             text += f" Matched, tracker against oracle: {matched}."
         if mismatched:

@@ -17,9 +17,12 @@ from estimators import INTERFACES, Evidence, MarginalReport, make_interface
 from estimators.laws import TemporalDependence, make_error_law
 from estimators.pipelines import (
     AxisSchedule,
+    cv_process_noise,
+    cv_transition,
     difference_schedule,
     injected_schedule,
     kalman_schedule,
+    kalman_steady_state,
 )
 from planners.scene import ScenePlanner
 from sim.engines.scene_batch import run_scene_chunk
@@ -133,6 +136,60 @@ def axis_schedule(scene: Scene, i: int, axis: int, rho: float) -> AxisSchedule:
     q = np.array([v.q[axis] for v in values])
     q_true = np.array([v.q_true[axis] for v in values])
     return kalman_schedule(dt, sigma_z, q, q_true, regime)
+
+
+def check_pipelines(scene: Scene) -> None:
+    """Refuse a pipeline whose exact reports float64 cannot compute (a Kalman filter whose
+    covariance is numerically degenerate, e.g. a detection noise far below the motion a
+    step adds), before any trial runs.
+
+    Raises:
+        ValueError: naming the obstacle (from 1), the axis and the values.
+    """
+    for i, o in enumerate(scene.obstacles):
+        if o.pipeline != "kalman":
+            continue
+        for axis in (0, 1):
+            if o.exact(axis):
+                continue
+            try:
+                with np.errstate(all="ignore"):
+                    good = _sound_filter(scene, i, axis)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                good = False
+            if not good:
+                v = o.regime_values
+                raise ValueError(
+                    f"obstacle[{i + 1}]: the Kalman filter of its {AXES[axis]} axis is "
+                    "numerically degenerate in float64 (sigma_z "
+                    f"{', '.join(f'{x.sigma_z[axis]:g}' for x in v)} m, q "
+                    f"{', '.join(f'{x.q[axis]:g}' for x in v)} m/s^2 at dt "
+                    f"{scene.robot.dt:g} s): give a detection noise nearer the motion of a "
+                    "step, q dt^2"
+                )
+
+
+def _sound_filter(scene: Scene, i: int, axis: int) -> bool:
+    """Whether obstacle i's Kalman filter on `axis` is computed soundly: each regime's steady
+    state solves its Riccati and Lyapunov equations (1e-6 relative), and every covariance of
+    the schedule is positive definite (its Cholesky factor exists)."""
+    o, dt = scene.obstacles[i], scene.robot.dt
+    f = cv_transition(dt)
+    for v in o.regime_values:
+        ss = kalman_steady_state(dt, v.q[axis], v.sigma_z[axis] ** 2, v.q_true[axis])
+        for prior, posterior, q in (
+            (ss.prior, ss.posterior, v.q[axis]),
+            (ss.true_prior, ss.true_posterior, v.q_true[axis]),
+        ):
+            again = f @ posterior @ f.T + cv_process_noise(dt, q)
+            if not np.allclose(again, prior, rtol=1e-6, atol=0.0):
+                return False
+    schedule = _shared_schedule(scene, i, axis, 0.0)
+    for c in (*schedule.covariance, *schedule.filter_covariance, schedule.initial_prior):
+        if not np.all(np.isfinite(c)):
+            return False
+        np.linalg.cholesky(c)  # raises unless positive definite
+    return True
 
 
 @lru_cache(maxsize=64)

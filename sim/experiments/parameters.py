@@ -244,6 +244,12 @@ def scene_of(values: dict, table) -> object | None:
             scene = scene.with_max_steps(steps)
         except ValueError as exc:  # nothing else depends on the step limit; one line anyway
             raise UsageError(f"--max-steps: scene '{scene.name}': {exc}") from None
+    from sim.engines.scene_run import check_pipelines
+
+    try:
+        check_pipelines(scene)
+    except ValueError as exc:
+        raise UsageError(f"--scene: scene '{scene.name}': {exc}") from None
     for name in _filter_interfaces(values):
         for i, o in enumerate(scene.obstacles, start=1):
             if o.pipeline != "kalman":

@@ -334,8 +334,8 @@ def paired_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     d = a.astype(np.int64) - b.astype(np.int64)
     n = d.size
     if n < 2:
-        return float(1e4 * d.mean()) if n else float("nan"), float("nan")
-    return float(1e4 * d.mean()), float(1e4 * d.std(ddof=1) / np.sqrt(n))
+        return float(1e4 * d.sum() / n) if n else float("nan"), float("nan")
+    return float(1e4 * int(d.sum()) / n), float(1e4 * d.std(ddof=1) / np.sqrt(n))
 
 
 def same_decisions(a: SceneOutcomes, b: SceneOutcomes | None) -> bool:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
-from sim.model.scene import Common, Obstacle, Scene
+from sim.model.scene import MAX_WINDOW, Common, Obstacle, Scene
 from sim.options import check_value
 
 BASES = ("injected", "difference", "kalman", "mismatched")
@@ -90,7 +90,7 @@ class PipelineParameters:
         positive = dict(lo=0.0, lo_open=True, hi=1e12)
         for name in ("difference_sigma_z", "kalman_sigma_z", "q", "q_ratio", "common_sigma"):
             check_value(f"PipelineParameters.{name}", getattr(self, name), **positive)
-        check_value("PipelineParameters.window", self.window, kind=int, lo=1, hi=10_000)
+        check_value("PipelineParameters.window", self.window, kind=int, lo=1, hi=MAX_WINDOW)
         check_value("PipelineParameters.common_phi", self.common_phi, lo=0.0, hi=1.0,
                     hi_open=True)  # fmt: skip
 
@@ -133,14 +133,18 @@ def variant_scene(scene: Scene, variant: str, params: PipelineParameters) -> Sce
     """The scene with every obstacle's errors from the variant's pipeline.
 
     Raises:
-        ValueError: a variant the model refuses (a Kalman filter with a common error), its
-            message the model's reason.
+        ValueError: a variant the model refuses (a Kalman filter with a common error, or
+            one whose covariance float64 cannot compute), its message the model's reason.
     """
+    from sim.engines.scene_run import check_pipelines
+
     obstacles = tuple(variant_obstacle(o, variant, params) for o in scene.obstacles)
-    return Scene(
+    out = Scene(
         name=f"{scene.name}-{slug(variant)}",
         robot=scene.robot,
         obstacles=obstacles,
         source=f"{scene.name} ({scene.source}) under the pipeline variant '{variant}'",
         common=params.common if has_common(variant) else None,
     )
+    check_pipelines(out)
+    return out

@@ -156,7 +156,11 @@ def test_the_run_directory(run_dir, split_study):
                  "pipelines.md", "trials.parquet"):  # fmt: skip
         assert name in manifest["files"], name
     md = (run_dir / "pipelines.md").read_text()
-    assert md.startswith("# composim pipelines\n\n**A Kalman tracker's marginals do not")
+    # a claim only where the paired excess is resolved (> 2 SE on every scene), else a question
+    assert md.startswith("# composim pipelines\n\n**A Kalman tracker's marginals do not") or (
+        md.startswith("# composim pipelines\n\n**Do a Kalman tracker's marginals compose?**")
+        and "not resolved above 2 standard errors" in md
+    )
     assert "Not run: `kalman+common`" in md
     csv_lines = (run_dir / "pipelines.csv").read_text().splitlines()
     assert len(csv_lines) == 1 + len(ps.study_rows(split_study))
