@@ -29,7 +29,11 @@ def _engine(text: str) -> str:
 
 
 OPTIONS: tuple[Option, ...] = (
-    p.RHO,
+    replace(
+        p.RHO,
+        help="error correlations (with a --scene whose obstacles all have pipelines, which "
+        "make their own dependence, the default is 0 alone)",
+    ),
     p.INTERFACE,
     p.ALPHA,
     p.TRIALS,
@@ -142,7 +146,10 @@ class ClosedLoopResult:
 def config_from(values: dict) -> ClosedLoopConfig:
     """The config of checked option values (`sim.options.read_all(OPTIONS, ...)`)."""
     if values["scene"]:
-        p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+        scene = p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+        defaults = {o.key: o.value for o in OPTIONS}
+        if values["rho"] == defaults["rho"] and not p.reads_rho(scene):
+            values = {**values, "rho": (0.0,)}  # every rho would give the same rows
     else:
         p.check_error_model(values)
     scenario = replace(PAPER_SCENARIO, max_steps=values["max_steps"])

@@ -273,6 +273,15 @@ def scene_of(values: dict, table) -> object | None:
     return scene
 
 
+def reads_rho(scene) -> bool:
+    """Whether --rho acts on some obstacle of `scene` (injected errors with no correlation
+    of their own in some regime); pipelines make their own dependence."""
+    return any(
+        o.pipeline == "injected" and any(v.rho is None for v in o.regime_values)
+        for o in scene.obstacles
+    )
+
+
 def config_scene(config, table, max_steps: int | None = None):
     """The `Scene` of a config's `scene` (its rho, error law and the options a scene sets
     for itself checked as the command line checks them; `max_steps` from --max-steps),
