@@ -115,13 +115,11 @@ class ScenePlanner:
             self.crossings, interfaces, estimates, motions, strict=True
         ):
             tau = np.maximum(0.0, c - u) / self.speed
-            law_a = along.predict(pa, va, tau) if m_a is None else along.predict(pa, va, tau, m_a)
+            law_a = along.predict(pa, va, tau, m_a)
             risk = law_a.probability_within(self.radius)
             law_c = None
             if across is not None:
-                law_c = (
-                    across.predict(pc, vc, tau) if m_c is None else across.predict(pc, vc, tau, m_c)
-                )
+                law_c = across.predict(pc, vc, tau, m_c)
                 risk = risk * law_c.probability_within(self.radius)
             committed = u > c + self.commit
             committed_all &= committed

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 import time
 
 from sim import options as opt
 from sim.cli.columns import maybe
-from sim.cli.common import check_format, config_of, log, open_run, progress
+from sim.cli.common import check_format, config_of, emit, log, open_run, progress
 from sim.experiments.pipelines import study as ps
 from sim.experiments.pipelines import variants as pv
 from sim.io.formats import fixed, markdown_table, to_csv, to_json, to_table
@@ -366,12 +365,7 @@ def emit_study(args, run, study, config, elapsed: float, workers: int) -> None:
         "openloop": ps.openloop_table(study),
         "pipelines": ps.variant_pipelines(study),
     }
-    if args.format == "json":
-        sys.stdout.write(to_json(document))
-    elif args.format == "csv":
-        sys.stdout.write(to_csv(rows, lists="columns"))
-    else:
-        sys.stdout.write(to_table(rows, COLUMNS))
+    emit(args, document, COLUMNS)
     if run is not None:
         t1 = time.perf_counter()
         write_study(run, study, config, document)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 import time
 
 from sim import options as opt
 from sim.cli.columns import maybe
-from sim.cli.common import check_format, config_of, log, open_run, progress
+from sim.cli.common import check_format, config_of, emit, log, open_run, progress
 from sim.experiments import scenes
 from sim.io.formats import fixed, percent, to_csv, to_json, to_table
 from sim.parallel.pool import abandon, worker_pool
@@ -93,12 +92,7 @@ def cmd_scenes(args) -> int:
     log(f"scenes: {n} trial-conditions in {elapsed:.2f} s ({workers} workers)")
     rows = scenes.study_rows(study)
     document = {"config": config.as_dict(), "rows": rows}
-    if args.format == "json":
-        sys.stdout.write(to_json(document))
-    elif args.format == "csv":
-        sys.stdout.write(to_csv(rows, lists="columns"))
-    else:
-        sys.stdout.write(to_table(rows, COLUMNS))
+    emit(args, document, COLUMNS)
     if run is not None:
         write_study(run, study, config, document)
         run.timing("scenes", elapsed)

@@ -21,7 +21,6 @@ from sim.model.scenario import MAX_STEPS
 from sim.options import check_value
 
 PIPELINES = ("injected", "difference", "kalman")  # estimator pipelines (SPEC section 11)
-FILTERED = ("difference", "kalman")  # pipelines fed with detections (sigma_z)
 MAX_WINDOW = 500  # a difference pipeline's window, at most [steps] (earlier detections held)
 Q_RANGE = (1e-12, 1e12)  # a Kalman axis's acceleration noise [m/s^2]
 MIN_LANE_ANGLE = 5.0  # lanes within this of the route's direction are refused [deg]

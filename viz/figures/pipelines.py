@@ -22,8 +22,8 @@ from viz.figures import png
 from viz.figures.paper import FULL_WIDTH, RC, Style
 from viz.figures.paper import _new_figure as new_figure
 from viz.figures.paper import interface_style as paper_style
+from viz.figures.scenes import HATCH, legend_handles
 
-HATCH = {"product": "", "union": "////", "max": "...."}
 TRACKER = Style("#7B3F9E", "X", (0, (2, 1)), "Tracker (filter's P)")
 NOT_RUN = "#999999"
 DPI = 200  # [dots per inch] study figures, for the screen (the paper's are 300)
@@ -43,15 +43,7 @@ def _grid(n: int, most: int = 3):
 
 
 def _legend(fig, names, combines) -> None:
-    handles = [
-        matplotlib.patches.Patch(color=interface_style(n).color, label=interface_style(n).label)
-        for n in names
-    ] + [
-        matplotlib.patches.Patch(
-            facecolor="white", edgecolor="#333333", hatch=HATCH[c], label=f"combine: {c}"
-        )
-        for c in combines
-    ]
+    handles = legend_handles(names, combines, interface_style, HATCH)
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 7),
                fontsize=6.5)  # fmt: skip
 

@@ -60,15 +60,7 @@ def _bars(rows: list[dict], value: str, se: str | None, ylabel: str) -> object:
             ax.set_visible(False)
         for ax in axes[::cols]:
             ax.set_ylabel(ylabel)
-        handles = [
-            matplotlib.patches.Patch(color=interface_style(n).color, label=interface_style(n).label)
-            for n in names
-        ] + [
-            matplotlib.patches.Patch(
-                facecolor="white", edgecolor="#333333", hatch=HATCH[c], label=f"combine: {c}"
-            )
-            for c in combines
-        ]
+        handles = legend_handles(names, combines, interface_style, HATCH)
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=7)
     return fig
 
@@ -122,3 +114,14 @@ FIGURES = {
 def render_scene_figures(rows: list[dict]) -> dict[str, bytes]:
     """Every figure of the study as PNG bytes: file name -> bytes."""
     return {name: to_png(draw(rows)) for name, draw in FIGURES.items()}
+
+
+def legend_handles(names, combines, style, hatch) -> list:
+    """A figure key: a colour patch per interface (`style(name)`), then a hatched white
+    patch per risk combination (`hatch[combine]`)."""
+    return [matplotlib.patches.Patch(color=style(n).color, label=style(n).label) for n in names] + [
+        matplotlib.patches.Patch(
+            facecolor="white", edgecolor="#333333", hatch=hatch[c], label=f"combine: {c}"
+        )
+        for c in combines
+    ]

@@ -199,3 +199,37 @@ def dashes(points, dash: float, gap: float | None = None) -> list[list[list[floa
             u, v = s / length, min(s + dash, length) / length
             out.append([(a + u * (b - a)).tolist(), (a + v * (b - a)).tolist()])
     return out
+
+
+def error_plane_axes(ex: float, ey: float, ppu: float, *, line: float, grid: float):
+    """An (e_p, e_v) plane's frame: the data box [-ex, ex] x [-ey, ey], the zero lines and a
+    grid (`line` and `grid` their radii), tick labels and the axes' names; returns the
+    `LineStrips2D` and the labels' `Points2D`."""
+    xs = nice_ticks(-ex, ex, 5)
+    xs = xs[(xs > -ex) & (xs < ex)]
+    ys = nice_ticks(-ey, ey, 5)
+    ys = ys[(ys > -ey) & (ys < ey)]
+    box = [[[-ex, -ey], [ex, -ey], [ex, ey], [-ex, ey], [-ex, -ey]]]
+    strips = [
+        *box,
+        [[-ex, 0.0], [ex, 0.0]],
+        [[0.0, -ey], [0.0, ey]],
+        *grid_strips(xs, ys, (-ex, ex), (-ey, ey)).tolist(),
+    ]
+    k = len(strips) - 3
+    axes = rr.LineStrips2D(
+        strips,
+        radii=[line] * 3 + [grid] * k,
+        colors=[(120, 120, 120)] * 3 + [GRID] * k,
+        draw_order=0.0,
+    )
+    labels = Labels().axis(xs=xs, ys=ys, x_at=-ex, y_at=-ey, ppu=ppu)
+    labels.add(
+        [
+            left_of(ex, -ey - 38.0 / ppu, "e_p [m]", ppu),
+            right_of(-ex - 8.0 / ppu, ey + 11.0 / ppu, "e_v [m/s]", ppu),
+        ],
+        ["e_p [m]", "e_v [m/s]"],
+        AXIS_TEXT,
+    )
+    return axes, labels.points(draw_order=20.0)

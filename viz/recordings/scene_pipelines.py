@@ -298,33 +298,8 @@ def _log_samples(log, replay, plane: ErrorPlane, index) -> None:
 def _log_plane_axes(log, plane: ErrorPlane) -> None:
     """The data box, the zero lines, a grid, tick labels and the axes' names."""
     (ex, ey), ppu = plane.box, plane.ppu
-    xs = marks.nice_ticks(-ex, ex, 5)
-    xs = xs[(xs > -ex) & (xs < ex)]
-    ys = marks.nice_ticks(-ey, ey, 5)
-    ys = ys[(ys > -ey) & (ys < ey)]
-    strips = [
-        [[-ex, -ey], [ex, -ey], [ex, ey], [-ex, ey], [-ex, -ey]],
-        [[-ex, 0.0], [ex, 0.0]],
-        [[0.0, -ey], [0.0, ey]],
-        *marks.grid_strips(xs, ys, (-ex, ex), (-ey, ey)).tolist(),
-    ]
-    k = len(strips) - 3
-    axes = rr.LineStrips2D(
-        strips,
-        radii=[0.5 / ppu] * 3 + [0.25 / ppu] * k,
-        colors=[(120, 120, 120)] * 3 + [marks.GRID] * k,
-        draw_order=0.0,
-    )
-    labels = marks.Labels().axis(xs=xs, ys=ys, x_at=-ex, y_at=-ey, ppu=ppu)
-    labels.add(
-        [
-            marks.left_of(ex, -ey - 38.0 / ppu, "e_p [m]", ppu),
-            marks.right_of(-ex - 8.0 / ppu, ey + 11.0 / ppu, "e_v [m/s]", ppu),
-        ],
-        ["e_p [m]", "e_v [m/s]"],
-        marks.AXIS_TEXT,
-    )
-    log.log(f"errors/axes/{plane.key}", axes, labels.points(draw_order=20.0), static=True)
+    axes, labels = marks.error_plane_axes(ex, ey, ppu, line=0.5 / ppu, grid=0.25 / ppu)
+    log.log(f"errors/axes/{plane.key}", axes, labels, static=True)
 
 
 def log_covariance_series(log, replay, plane: ErrorPlane) -> None:

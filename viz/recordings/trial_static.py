@@ -97,31 +97,5 @@ def log_errors_static(log, replay, scene: TrialScene) -> None:
     )
     ex, ey = scene.errors_box
     ppu = scene.errors_ppu
-    xs = marks.nice_ticks(-ex, ex, 5)
-    xs = xs[(xs > -ex) & (xs < ex)]
-    ys = marks.nice_ticks(-ey, ey, 5)
-    ys = ys[(ys > -ey) & (ys < ey)]
-    box = [[[-ex, -ey], [ex, -ey], [ex, ey], [-ex, ey], [-ex, -ey]]]
-    strips = [
-        *box,
-        [[-ex, 0.0], [ex, 0.0]],
-        [[0.0, -ey], [0.0, ey]],
-        *marks.grid_strips(xs, ys, (-ex, ex), (-ey, ey)).tolist(),
-    ]
-    k = len(strips) - 3
-    axes = rr.LineStrips2D(
-        strips,
-        radii=[0.003] * 3 + [0.0015] * k,
-        colors=[(120, 120, 120)] * 3 + [marks.GRID] * k,
-        draw_order=0.0,
-    )
-    labels = marks.Labels().axis(xs=xs, ys=ys, x_at=-ex, y_at=-ey, ppu=ppu)
-    labels.add(
-        [
-            marks.left_of(ex, -ey - 38.0 / ppu, "e_p [m]", ppu),
-            marks.right_of(-ex - 8.0 / ppu, ey + 11.0 / ppu, "e_v [m/s]", ppu),
-        ],
-        ["e_p [m]", "e_v [m/s]"],
-        marks.AXIS_TEXT,
-    )
-    log.log("errors/axes", axes, labels.points(draw_order=20.0), static=True)
+    axes, labels = marks.error_plane_axes(ex, ey, ppu, line=0.003, grid=0.0015)
+    log.log("errors/axes", axes, labels, static=True)
