@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import difflib
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import ClassVar
 
 import numpy as np
@@ -25,6 +25,7 @@ from estimators.composition import (
 )
 from estimators.modules import MarginalReport
 from estimators.predictions import EmpiricalPrediction, GaussianPrediction
+from estimators.registry import PluginError, Registry, check_part_class
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,18 @@ class Interface(ABC):
     """An uncertainty interface: marginal reports (plus evidence) -> predictive law.
 
     Subclasses set `kind`, implement `composed_variance` (the variance of e_p + h e_v that
-    the interface assumes) and `assumed_covariance`, and register with `@register`.
+    the interface assumes) and `assumed_covariance`, and register with `@register` (a
+    plug-in declares an entry point in the group ``composim.interfaces`` instead, named
+    by its `kind`). The class attributes say what it needs:
+
+    - `takes_parameter`: a name ``kind:X`` with X in [0, 1], given to ``__init__``;
+    - `needs`, `optional`: the `Evidence` fields given to ``__init__`` by keyword;
+    - `in_all`: part of the word ``all``;
+    - `reads_reports`: False when its law comes from its evidence alone;
+    - `compiles`: its `predict` is the base Gaussian one (mean p_hat + h v_hat, variance
+      `composed_variance(h)`), so the compiled engine may tabulate it. The built-ins are
+      trusted; a plug-in that sets it runs compiled only after a batch of its trials gives
+      the same outcomes in compiled code as in NumPy (`sim.engines.compiled`).
     """
 
     kind: ClassVar[str]
@@ -60,6 +72,7 @@ class Interface(ABC):
     optional: ClassVar[frozenset[str]] = frozenset()  # evidence used when there is some
     in_all: ClassVar[bool] = True  # part of the word `all` (False: needs a tracking filter)
     reads_reports: ClassVar[bool] = True  # False: its law comes from its evidence alone
+    compiles: ClassVar[bool] = False  # a plug-in's claim that the compiled engine may run it
 
     def __init__(self, reports: MarginalReport) -> None:
         self.reports = reports
@@ -96,13 +109,18 @@ class Interface(ABC):
         return f"<interface {self.name}>"
 
 
-INTERFACES: dict[str, type[Interface]] = {}
+def _accept(name: str, cls) -> type[Interface]:
+    """A plug-in's interface class, checked (see `check_interface_class`)."""
+    check_interface_class(name, cls)
+    return cls
+
+
+INTERFACES = Registry("composim.interfaces", "interface", _accept)
 
 
 def register(cls: type[Interface]) -> type[Interface]:
     """Add an interface class to the registry under its `kind`."""
-    INTERFACES[cls.kind] = cls
-    return cls
+    return INTERFACES.register(cls.kind, cls)
 
 
 def _cov(sp: float, sv: float, cpv: float) -> np.ndarray:
@@ -364,12 +382,18 @@ def canonical_interface_name(name: str) -> str:
 def make_interface(name: str, reports: MarginalReport, evidence: Evidence) -> Interface:
     """Build the interface `name` from the marginal reports and the evidence it may use."""
     kind, param = parse_interface_name(name)
-    cls = INTERFACES[kind]
+    return build_interface(INTERFACES[kind], param, reports, evidence)
+
+
+def build_interface(
+    cls: type[Interface], param: float | None, reports: MarginalReport, evidence: Evidence
+) -> Interface:
+    """An instance of the interface class `cls` (with its parameter, when it takes one)."""
     kwargs = {}
     for field in sorted(cls.needs):
         value = getattr(evidence, field)
         if value is None:
-            raise ValueError(f"interface '{kind}' needs evidence '{field}'")
+            raise ValueError(f"interface '{cls.kind}' needs evidence '{field}'")
         kwargs[field] = value
     for field in sorted(cls.optional):
         if getattr(evidence, field) is not None:
@@ -377,3 +401,74 @@ def make_interface(name: str, reports: MarginalReport, evidence: Evidence) -> In
     if cls.takes_parameter:
         return cls(reports, param)
     return cls(reports, **kwargs)
+
+
+# A plug-in interface is tried on these before it is registered: reports, evidence of every
+# kind and horizons [s] (a calibration set of fixed numbers: no random state).
+_TRIAL_REPORTS = MarginalReport(0.30, 0.20)
+_TRIAL_HORIZONS = np.array([0.0, 0.5, 3.0])
+_TRIAL_EVIDENCE = Evidence(
+    rho=0.5,
+    calibration_errors=np.column_stack(
+        [0.30 * np.sin(np.arange(1.0, 65.0)), 0.20 * np.cos(np.arange(1.0, 65.0) * 1.7)]
+    ),
+    filter_covariance=np.array([[0.09, 0.03], [0.03, 0.04]]),
+    motion_normals=np.cos(np.arange(1.0, 65.0) * 2.3),
+)
+
+
+def check_interface_class(name: str, cls) -> None:
+    """Check a plug-in's interface class: what it declares, and what it returns on trial
+    reports and evidence at a few horizons.
+
+    Raises:
+        TypeError or ValueError: the first thing wrong, in one line.
+    """
+    check_part_class(name, cls, Interface)
+    known = {f.name for f in fields(Evidence)}
+    unknown = sorted((set(cls.needs) | set(cls.optional)) - known)
+    if unknown:
+        raise ValueError(f"needs unknown evidence {', '.join(unknown)}; known: {sorted(known)}")
+    parameter = 0.5 if cls.takes_parameter else None
+    interface = build_interface(cls, parameter, _TRIAL_REPORTS, _TRIAL_EVIDENCE)
+    h = _TRIAL_HORIZONS
+    variance = interface.composed_variance(h)
+    if not isinstance(variance, np.ndarray | float | np.floating) or np.shape(variance) != h.shape:
+        raise TypeError(
+            f"composed_variance of {h.size} horizons gave {type(variance).__name__} "
+            f"of shape {np.shape(variance)}, not an array of shape {h.shape}"
+        )
+    zeros = np.zeros(h.shape)
+    prediction = interface.predict(zeros, zeros, h)
+    check_prediction(prediction, h)
+    covariance = interface.assumed_covariance(3.0)
+    if np.shape(covariance) != (2, 2) or not np.all(np.isfinite(covariance)):
+        raise TypeError("assumed_covariance(h) is not a finite 2x2 array")
+
+
+def check_prediction(prediction, horizon, risk=None) -> None:
+    """Check an interface's prediction: a law with `probability_within`, finite means,
+    a finite non-negative variance (a Gaussian law) and its risk in [0, 1] (`risk` as the
+    planner computed it, else within 0.5 m).
+
+    Raises:
+        PluginError: what is wrong, in one line (the caller names the interface and step).
+    """
+    if not callable(getattr(prediction, "probability_within", None)):
+        raise PluginError(
+            f"predict gave {type(prediction).__name__}, not a law with probability_within "
+            "(estimators.predictions.GaussianPrediction or EmpiricalPrediction)"
+        )
+    mean = np.asarray(getattr(prediction, "mean", np.nan), dtype=float)
+    if not np.all(np.isfinite(mean)):
+        raise PluginError("predict gave a mean that is not finite")
+    if isinstance(prediction, GaussianPrediction):
+        variance = np.asarray(prediction.variance, dtype=float)
+        bad = ~np.isfinite(variance) | (variance < 0)
+        if bad.any():
+            value = variance[bad].flat[0]
+            at = np.broadcast_to(np.asarray(horizon, dtype=float), variance.shape)[bad].flat[0]
+            raise PluginError(f"predict gave the variance {value:g} at horizon {at:g} s")
+    risk = np.asarray(prediction.probability_within(0.5) if risk is None else risk, dtype=float)
+    if not np.all((risk >= 0) & (risk <= 1)):  # NaN fails too
+        raise PluginError(f"its law gave the risk {risk[~((risk >= 0) & (risk <= 1))].flat[0]:g}")

@@ -1,4 +1,4 @@
-"""The planner over all obstacles of a scene (SPEC section 10): per-obstacle risks, combined.
+"""The built-in planners over all obstacles of a scene (SPEC section 10).
 
 For each obstacle i whose crossing the robot has not passed by `commit`, the horizon is
 tau_i = max(0, c_i - u) / speed (u the robot's route coordinate, c_i the crossing's), and
@@ -7,9 +7,14 @@ the interface's predicted position at tau_i relative to the crossing (an exact a
 point mass at 0: its factor is 1 and is left out, so one exact axis changes no bit). The
 combined risk over the obstacles not yet committed is `product` (1 - prod(1 - q_i),
 obstacles independent), `union` (min(1, sum q_i), valid under any dependence) or `max`;
-with one obstacle it is q_1 itself. The robot goes when every crossing is committed or the
-combined risk is below alpha. With the crossing's numbers this is `CrossingController.plan`
-operation for operation.
+with one obstacle it is q_1 itself (`planners.base`).
+
+- `go-stop` (`GoStopPlanner`): the robot goes at full speed when
+  every crossing is committed or the combined risk is below alpha, else it stays put. With
+  the crossing's numbers this is `CrossingController.plan` operation for operation.
+- `speed` (`SpeedPlanner`): the fastest of a few speeds (`SPEED_FRACTIONS` of full speed)
+  whose combined risk, each obstacle at tau_i = max(0, c_i - u) / s, is below alpha; full
+  speed when every crossing is committed; else it stops.
 """
 
 from __future__ import annotations
@@ -19,112 +24,83 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators import Interface
+from planners.base import (
+    COMBINE,
+    ObstacleForecast,
+    ObstaclePlan,
+    Planner,
+    RobotState,
+    ScenePlan,
+    combine_risks,
+    register_planner,
+)
 
-COMBINE = ("product", "union", "max")  # how per-obstacle risks combine
-
-
-def combine_risks(q: Sequence[np.ndarray], combine: str) -> np.ndarray:
-    """The combined risk of per-obstacle risks `q` (0 for a committed crossing)."""
-    if len(q) == 1:
-        return q[0]
-    if combine == "product":
-        clear = 1.0 - q[0]
-        for qi in q[1:]:
-            clear = clear * (1.0 - qi)
-        return 1.0 - clear
-    if combine == "union":
-        total = q[0]
-        for qi in q[1:]:
-            total = total + qi
-        return np.minimum(1.0, total)
-    if combine == "max":
-        top = q[0]
-        for qi in q[1:]:
-            top = np.maximum(top, qi)
-        return top
-    raise ValueError(f"unknown combine '{combine}'; valid: {', '.join(COMBINE)}")
+# The speeds the `speed` planner tries, fastest first, as fractions of full speed: four
+# levels keep the choice cheap (one risk evaluation per level and obstacle) and the slowest
+# still moves (a quarter of full speed), so that the robot creeps rather than waits.
+SPEED_FRACTIONS = (1.0, 0.75, 0.5, 0.25)
 
 
+@register_planner
 @dataclass(frozen=True)
-class ObstaclePlan:
-    """What the planner computed for one obstacle (arrays over the trials)."""
+class GoStopPlanner(Planner):
+    """Go/stop rule over several crossings with risk threshold alpha: go at full speed when
+    every crossing is committed or the combined risk at full speed is below alpha; else
+    stay put for this step."""
 
-    tau: np.ndarray  # time to its crossing [s]
-    along: object  # predictive law of the along-lane offset at the crossing
-    across: object | None  # of the across-lane offset (None: exact axis)
-    risk: np.ndarray  # q_i
-    committed: np.ndarray  # past its crossing by `commit`: no longer stopped for
+    kind = "go-stop"
 
-
-@dataclass(frozen=True)
-class ScenePlan:
-    obstacles: tuple[ObstaclePlan, ...]
-    risk: np.ndarray  # the combined risk
-    go: np.ndarray
-    committed: np.ndarray  # every crossing committed: the robot goes whatever the risk
-
-
-@dataclass(frozen=True)
-class ScenePlanner:
-    """Go/stop rule over several crossings with risk threshold alpha.
-
-    Attributes:
-        alpha: Risk threshold, in (0, 1).
-        radius: Conflict radius r [m].
-        speed: Robot speed when it goes [m/s].
-        commit: Past a crossing by this, the robot no longer stops for it [m].
-        crossings: Route coordinate c_i of each crossing [m].
-        combine: "product", "union" or "max".
-    """
-
-    alpha: float
-    radius: float
-    speed: float
-    commit: float
-    crossings: tuple[float, ...]
-    combine: str = "product"
-
-    def __post_init__(self) -> None:
-        if self.combine not in COMBINE:
-            raise ValueError(f"unknown combine '{self.combine}'; valid: {', '.join(COMBINE)}")
-
-    def plan(
-        self,
-        interfaces: Sequence[tuple[Interface, Interface | None]],
-        u: np.ndarray,
-        estimates: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]],
-        motions: Sequence[tuple] | None = None,
-    ) -> ScenePlan:
-        """One decision per trial from this step's estimates.
-
-        Args:
-            interfaces: Per obstacle, the (along, across) interfaces (across None: exact).
-            u: The robot's route coordinate [m].
-            estimates: Per obstacle, (along offset, along velocity, across offset, across
-                velocity) as published (across None: exact) [m, m/s].
-            motions: Per obstacle, (along, across) functions h -> the variance the truth's
-                own motion adds by horizon h (None: constant velocity), or None for all.
-        """
-        u = np.asarray(u, dtype=float)
-        plans, open_risks = [], []
+    def plan(self, robot: RobotState, forecasts: Sequence[ObstacleForecast]) -> ScenePlan:
+        u = robot.u
+        plans = []
         committed_all = np.ones(u.shape, dtype=bool)
-        if motions is None:
-            motions = ((None, None),) * len(self.crossings)
-        for c, (along, across), (pa, va, pc, vc), (m_a, m_c) in zip(
-            self.crossings, interfaces, estimates, motions, strict=True
-        ):
-            tau = np.maximum(0.0, c - u) / self.speed
-            law_a = along.predict(pa, va, tau, m_a)
-            risk = law_a.probability_within(self.radius)
-            law_c = None
-            if across is not None:
-                law_c = across.predict(pc, vc, tau, m_c)
-                risk = risk * law_c.probability_within(self.radius)
-            committed = u > c + self.commit
-            committed_all &= committed
-            plans.append(ObstaclePlan(tau, law_a, law_c, risk, committed))
-            open_risks.append(np.where(committed, 0.0, risk) if len(self.crossings) > 1 else risk)
-        combined = combine_risks(open_risks, self.combine)
+        for f in forecasts:
+            plans.append(f.at(self.time_to(f, u, self.speed)))
+            committed_all &= f.committed
+        combined = self.combined([p.risk for p in plans], [f.committed for f in forecasts])
         go = committed_all | (combined < self.alpha)
         return ScenePlan(tuple(plans), combined, go, committed_all)
+
+
+@register_planner
+@dataclass(frozen=True)
+class SpeedPlanner(Planner):
+    """The fastest of `SPEED_FRACTIONS` x full speed whose combined risk is below alpha.
+
+    Per trial: full speed where every crossing is committed; else the fastest candidate s
+    whose combined risk, each obstacle at tau_i = max(0, c_i - u) / s, is below alpha; else
+    stop (speed 0). The plan's risk and obstacle plans are those at the speed chosen (at
+    full speed where it stops); go = speed > 0.
+    """
+
+    kind = "speed"
+
+    def plan(self, robot: RobotState, forecasts: Sequence[ObstacleForecast]) -> ScenePlan:
+        u = robot.u
+        committed = [f.committed for f in forecasts]
+        committed_all = np.logical_and.reduce(committed) if committed else np.ones(u.shape, bool)
+        chosen = np.where(committed_all, self.speed, 0.0)
+        decided = committed_all.copy()
+        for fraction in SPEED_FRACTIONS:
+            if decided.all():
+                break
+            s = self.speed * fraction
+            risks = [f.at(self.time_to(f, u, s)).risk for f in forecasts]
+            admissible = ~decided & (self.combined(risks, committed) < self.alpha)
+            chosen[admissible] = s
+            decided |= admissible
+        at = np.where(chosen > 0.0, chosen, self.speed)
+        plans = tuple(f.at(self.time_to(f, u, at)) for f in forecasts)
+        combined = self.combined([p.risk for p in plans], committed)
+        return ScenePlan(plans, combined, chosen > 0.0, committed_all, chosen)
+
+
+__all__ = [
+    "COMBINE",
+    "SPEED_FRACTIONS",
+    "GoStopPlanner",
+    "ObstaclePlan",
+    "ScenePlan",
+    "SpeedPlanner",
+    "combine_risks",
+]

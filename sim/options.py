@@ -171,6 +171,27 @@ def name_list(option, text, parse):
     return tuple(names)
 
 
+class Words(Mapping):
+    """Words that stand for lists of names, each list made when the word is read (so that
+    it holds the installed plug-ins' names, and may refuse while one is broken).
+
+    Args:
+        words: Word -> a function giving its list.
+    """
+
+    def __init__(self, words: dict[str, Callable[[], tuple]]) -> None:
+        self._words = dict(words)
+
+    def __getitem__(self, word: str) -> tuple:
+        return self._words[word]()
+
+    def __iter__(self):
+        return iter(self._words)
+
+    def __len__(self) -> int:
+        return len(self._words)
+
+
 @dataclass(frozen=True)
 class Option:
     """One parameter of an experiment, as every front end sees it.
@@ -179,7 +200,8 @@ class Option:
         key: The name in configs and sweep files (``sigma_p``); the command line writes it
             ``--sigma-p``.
         default: The default as the command line spells it.
-        help: One line for ``--help``.
+        help: One line for ``--help`` (or a function giving it, when it names what is
+            registered: made when the help is shown, after the plug-ins are found).
         kind: float, int or str (a name checked by `parse`).
         many: A comma-separated list on the command line (a sweep gives one value per grid
             point unless `levels`).
@@ -193,7 +215,7 @@ class Option:
 
     key: str
     default: str
-    help: str
+    help: str | Callable[[], str]
     kind: type = float
     many: bool = False
     levels: bool = False
@@ -205,6 +227,11 @@ class Option:
     field: str | None = None
     sweep: bool = True
     expand: Mapping[str, tuple] | None = None
+
+    @property
+    def help_text(self) -> str:
+        """The line for ``--help``."""
+        return self.help() if callable(self.help) else self.help
 
     @property
     def flag(self) -> str:

@@ -28,7 +28,7 @@ LAYERS = (
     ("sim.report", "sim.audit"),
     ("sim.parallel",),
     ("viz",),
-    ("sim.cli",),
+    ("sim.cli", "sim.api"),  # the front ends: the command line and the public API
 )
 
 
@@ -134,4 +134,5 @@ def test_only_viz_draws_and_only_the_cli_imports_viz():
             assert not draws, f"{module} imports {sorted(draws)}"
         uses_viz = any(n == "viz" or n.startswith("viz.") for n in names)
         if module.startswith(("sim", "estimators", "planners")):
-            assert not uses_viz or module.startswith("sim.cli"), f"{module} imports viz"
+            front_end = module.startswith(("sim.cli", "sim.api"))
+            assert not uses_viz or front_end, f"{module} imports viz"

@@ -294,6 +294,7 @@ PLAUSIBLE = {
     "test_samples": st.integers(0, 100),
     "scene": st.sampled_from(["", "crossing", "two-lanes", "nowhere", "diagonal"]),
     "combine": st.sampled_from(["product", "union", "max", "sum"]),
+    "planner": st.sampled_from(["go-stop", "speed", "stop-go"]),
     "unknown": toml_junk,
 }
 SMALL_SIZES = {

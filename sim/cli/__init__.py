@@ -37,6 +37,10 @@ def _command(name: str):
         from sim.cli.sweep import cmd_sweep
 
         return cmd_sweep
+    if name == "plugins":
+        from sim.cli.plugins import cmd_plugins
+
+        return cmd_plugins
     from sim.cli.audit import cmd_audit
 
     return cmd_audit
@@ -418,7 +422,9 @@ def _main(argv: list[str] | None) -> int:
 
 def _failure(exc: BaseException) -> int:
     """The exit status of a command that raised `exc` (no signal involved)."""
-    if isinstance(exc, UsageError):
+    from estimators.registry import PluginError
+
+    if isinstance(exc, UsageError | PluginError):  # a plug-in's fault is the user's to mend
         print(f"composim: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     if isinstance(exc, BrokenPipeError):

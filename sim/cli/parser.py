@@ -23,7 +23,7 @@ def add_options(p: argparse.ArgumentParser, table: OptionTable) -> None:
     """One `--key` per option of the table, with its default and help."""
     for o in table:
         p.add_argument(
-            o.flag, dest=o.key, default=o.default, help=f"{o.help} (default {o.default})"
+            o.flag, dest=o.key, default=o.default, help=f"{o.help_text} (default {o.default})"
         )
 
 
@@ -121,6 +121,13 @@ def _audit(sub) -> None:
     add_arguments(p, output_arguments())
 
 
+def _plugins(sub) -> None:
+    p = sub.add_parser(
+        "plugins", help="the installed plug-ins (interfaces, planners, scenes), where each is from"
+    )
+    p.add_argument("--format", default="table", help="table | json (default table)")
+
+
 def build_parser(description: str, version: str) -> Parser:
     """The parser of every command; each subparser's `command` names it."""
     parser = Parser(prog="composim", description=description)
@@ -131,4 +138,5 @@ def build_parser(description: str, version: str) -> Parser:
     _check(sub)
     _sweep(sub)
     _audit(sub)
+    _plugins(sub)
     return parser

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+from planners.base import DEFAULT_PLANNER
 from sim import options as opt
 from sim.cli.columns import maybe
 from sim.cli.common import check_format, config_of, emit, log, open_run, progress
@@ -67,9 +68,10 @@ def headline(rows: list[dict]) -> str:
 
 def summary_markdown(rows: list[dict], config) -> str:
     table = to_table(rows, COLUMNS)
+    planner = "" if config.planner == DEFAULT_PLANNER else f", planner {config.planner}"
     return (
         f"# composim scenes\n\n{headline(rows)}\n\n{config.trials} matched trials per "
-        f"condition, alpha = {config.alpha:g}.\n\n```\n{table}```\n"
+        f"condition, alpha = {config.alpha:g}{planner}.\n\n```\n{table}```\n"
     )
 
 
@@ -127,7 +129,7 @@ def record_telling_trials(run, study, config) -> None:
             scene=text, combine=combine, rho=rho, alpha=config.alpha, index=index,
             trials=config.trials, interfaces=config.interfaces, seed=config.seed,
             n_cal=config.n_cal, marginals=config.marginals, dependence=config.dependence,
-            temporal_phi=config.temporal_phi,
+            temporal_phi=config.temporal_phi, planner=config.planner,
         )  # fmt: skip
         name = f"recordings/{scene.name}_trial{index:05d}.rrd"
         record_scene_trial(run.file(name), replay_scene_trial(trial))

@@ -108,7 +108,8 @@ def _print_scene_tables(document: dict, fmt: str) -> None:
             sys.stdout.write(to_csv([{"interface": name, **r} for r in rows], lists="columns"))
             continue
         print(
-            f"# scene {config['scene']}, trial {config['index']}, interface {name}, "
+            f"# scene {config['scene'] or config['scene_model']['name']}, "
+            f"trial {config['index']}, interface {name}, "
             f"rho {config['rho']:+g}, alpha {config['alpha']:g}, combine {config['combine']}"
         )
         n = len(config["scene_model"]["obstacles"])
@@ -124,7 +125,9 @@ def _print_scene_tables(document: dict, fmt: str) -> None:
 
 def _replay_of(config):
     """(replay, its document, how to print it, its recorder) of a crossing or scene trial."""
-    if getattr(config, "scene", ""):
+    from sim.experiments.scene_trial import SceneTrialConfig
+
+    if isinstance(config, SceneTrialConfig):  # a scene, or a planner other than go-stop
         from sim.experiments.scene_trial import replay_scene_trial, scene_trial_document
         from viz.recordings.scene_trial import record_scene_trial
 

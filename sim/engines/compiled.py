@@ -10,7 +10,11 @@ Which path runs when (`sim.engines.run.run_batch`, engine "batch"):
   interface, and the conformal one). Any other condition (other marginals or copulas, an
   interface without a table, a subclass of any of these) runs
   `sim.engines.batch.run_chunk`, the NumPy statement of the rule, which stays the
-  reference. The pymunk world always runs through `sim.engines.step.run_trials`.
+  reference. An interface of a plug-in runs here only when its class declares the
+  capability (`Interface.compiles`) and a block of `EQUALITY_TRIALS` trials gives the
+  same outcomes here as in NumPy, the equality the tests check for the built-ins
+  (`equal_to_numpy`); else its condition runs in NumPy. The pymunk world always runs
+  through `sim.engines.step.run_trials`.
 - Small batches run in NumPy too: importing numba and loading the compiled kernel costs
   about half a second, more than the NumPy path needs for `COMPILE_WORTH` trial-conditions.
 
@@ -36,16 +40,18 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from estimators.interfaces import INTERFACES
 from estimators.laws import GaussianErrorLaw, TemporalDependence
-from planners.crossing import CrossingController
+from planners.crossing import CrossingController, time_to_crossing
 from sim.engines.batch import ArrayPhysics, run_chunk
 from sim.engines.gotable import GAUSSIAN, GoTable, go_table
 from sim.engines.step import StepRule, run_trials
 from sim.model.outcomes import NO_COLLISION, TrialOutcomes
-from sim.model.randomness import TRIAL_BLOCK, TrialDraws
+from sim.model.randomness import DEFAULT_SEED, TRIAL_BLOCK, TrialDraws
 from sim.model.scenario import CrossingScenario
 
 COMPILE_WORTH = 200_000  # trial-conditions from which loading the kernel pays [trials]
+EQUALITY_TRIALS = 4 * TRIAL_BLOCK  # a plug-in's trials compared with NumPy before it runs here
 MORE_STEPS = 8  # steps drawn and run at a time once the first trials may end [steps]
 
 
@@ -97,7 +103,47 @@ def compiled_table(rule: StepRule, scenario: CrossingScenario) -> GoTable | None
         return None
     if type(rule.controller) is not CrossingController:
         return None
-    return go_table(rule.controller, rule.interface, robot_positions(scenario))
+    x = robot_positions(scenario)
+    if INTERFACES.is_foreign(type(rule.interface)) and not _plugin_may_compile(rule, x):
+        return None
+    return go_table(rule.controller, rule.interface, x)
+
+
+def _plugin_may_compile(rule: StepRule, robot_x: np.ndarray) -> bool:
+    """A plug-in's interface declares the capability, and its variances at every horizon
+    the table holds are finite and non-negative (else the NumPy path reports the step)."""
+    if not getattr(type(rule.interface), "compiles", False):
+        return False
+    tau = np.unique(time_to_crossing(robot_x, rule.controller.speed))
+    try:
+        variance = np.asarray(rule.interface.composed_variance(tau), dtype=float)
+    except Exception:  # the NumPy path raises it at the step, naming the plug-in
+        return False
+    return variance.shape == tau.shape and bool(np.all(np.isfinite(variance) & (variance >= 0)))
+
+
+_EQUAL: dict[tuple, bool] = {}  # equal_to_numpy's verdicts in this process
+
+
+def _equal(rule: StepRule, scenario: CrossingScenario) -> bool:
+    """`equal_to_numpy`, once per process for a rule's interface class, reports, law,
+    planner and world (a sweep builds the same rule for each of its tasks)."""
+    i = rule.interface
+    key = (type(i), i.reports, rule.law, rule.controller, rule.temporal, scenario)
+    if key not in _EQUAL:
+        _EQUAL[key] = equal_to_numpy(rule, scenario)
+    return _EQUAL[key]
+
+
+def equal_to_numpy(rule: StepRule, scenario: CrossingScenario, seed: int = DEFAULT_SEED) -> bool:
+    """Whether the kernel gives `rule` the NumPy path's outcomes on `EQUALITY_TRIALS`
+    trials of `seed`, field by field (the test a plug-in passes before it runs compiled)."""
+    compiled = CompiledConditions([rule], scenario, threads=1, trusted=True)
+    if not compiled.fast:
+        return False
+    [fast] = compiled(TrialDraws(seed, 0, EQUALITY_TRIALS, scenario))
+    reference = run_chunk(TrialDraws(seed, 0, EQUALITY_TRIALS, scenario), rule, scenario)
+    return all(np.array_equal(a, b) for a, b in zip(_fields(fast), _fields(reference), strict=True))
 
 
 class CompiledConditions:
@@ -109,6 +155,7 @@ class CompiledConditions:
         threads: Threads over blocks (default `available_threads()`).
         compiled: Whether eligible conditions run compiled (False: every condition runs
             in NumPy).
+        trusted: Skip the equality test of plug-ins (the test itself runs so).
     """
 
     def __init__(
@@ -117,10 +164,17 @@ class CompiledConditions:
         scenario: CrossingScenario,
         threads: int | None = None,
         compiled: bool = True,
+        trusted: bool = False,
     ) -> None:
         self.rules, self.scenario = list(rules), scenario
         self.threads = available_threads() if threads is None else max(1, int(threads))
         tables = [compiled_table(r, scenario) if compiled else None for r in self.rules]
+        if not trusted:  # a foreign interface runs here only once it equals NumPy
+            tables = [
+                None if t is None or (INTERFACES.is_foreign(type(r.interface))
+                                      and not _equal(r, scenario)) else t
+                for t, r in zip(tables, self.rules, strict=True)
+            ]  # fmt: skip
         self.fast = [i for i, t in enumerate(tables) if t is not None]
         self.general = [i for i, t in enumerate(tables) if t is None]
         if self.fast:

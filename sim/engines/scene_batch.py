@@ -3,11 +3,12 @@
 Bodies are held in world coordinates and move by p + v dt per component, as the pymunk
 world's kinematic bodies do (`sim.model.scene`'s geometry, written once for both): the
 robot along its route, each obstacle along its lane. The planner is given the robot's
-route coordinate u and each obstacle's offset along its lane. A collision with obstacle i
-is its position relative to the robot, in the route frame, inside the route-aligned square
-of half-width w_robot + w_i: after the move (discrete) or at some instant of the step
-(swept, exact: the relative motion is linear within a step). With the crossing's numbers
-these are `sim.engines.batch.ArrayPhysics`'s operations and values.
+route coordinate u and each obstacle's offset along its lane; the robot moves by (s d) dt,
+s the speed the planner chose for the trial (full speed or 0 for go/stop). A collision with
+obstacle i is its position relative to the robot, in the route frame, inside the
+route-aligned square of half-width w_robot + w_i: after the move (discrete) or at some
+instant of the step (swept, exact: the relative motion is linear within a step). With the
+crossing's numbers these are `sim.engines.batch.ArrayPhysics`'s operations and values.
 """
 
 from __future__ import annotations
@@ -81,10 +82,16 @@ class SceneArrayPhysics:
             for i in obstacles
         }
 
-    def move(self, go, moving=None):
-        rx, ry = np.where(go, self.rx + self.robot_step[0], self.rx), self.ry
-        if self.robot_step[1] != 0.0:
-            ry = np.where(go, self.ry + self.robot_step[1], self.ry)
+    def move(self, go, moving=None, speed=None):
+        if speed is None:  # full speed where go
+            rx, ry = np.where(go, self.rx + self.robot_step[0], self.rx), self.ry
+            if self.robot_step[1] != 0.0:
+                ry = np.where(go, self.ry + self.robot_step[1], self.ry)
+        else:  # (s d) dt: at full speed the same bits as `robot_step`
+            rx = np.where(go, self.rx + (speed * self.d[0]) * self.dt, self.rx)
+            ry = self.ry
+            if self.robot_step[1] != 0.0:
+                ry = np.where(go, self.ry + (speed * self.d[1]) * self.dt, self.ry)
         ox, oy = self.ox + self.ox_step, self.oy + self.oy_step
         bends = {}
         for i, (v, a) in (moving or {}).items():  # accelerating: their own step this time

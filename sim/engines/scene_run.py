@@ -24,7 +24,7 @@ from estimators.pipelines import (
     kalman_schedule,
     kalman_steady_state,
 )
-from planners.scene import ScenePlanner
+from planners.base import DEFAULT_PLANNER, make_planner
 from sim.engines.scene_batch import run_scene_chunk
 from sim.engines.scene_step import AxisModel, SceneRule, SceneStep
 from sim.model.deployment import Condition, calibration_errors, deploy_interface
@@ -46,6 +46,7 @@ class SceneModel:
         n_cal: Calibration samples of the empirical and conformal interfaces.
         marginals, dependence: The error law family of every axis (section 2).
         temporal_phi: AR(1) coefficient of every axis's driving normals across steps.
+        planner: The registered planner's name (`planners.base.PLANNERS`).
     """
 
     seed: int
@@ -53,12 +54,16 @@ class SceneModel:
     marginals: str = "gaussian"
     dependence: str = "gaussian"
     temporal_phi: float = 0.0
+    planner: str = DEFAULT_PLANNER
 
     @classmethod
-    def of(cls, model) -> SceneModel:
+    def of(cls, model, planner: str = DEFAULT_PLANNER) -> SceneModel:
         """The scene's part of a crossing's `EngineModel` (a scene sets its own sigmas,
-        radius and geometry)."""
-        return cls(model.seed, model.n_cal, model.marginals, model.dependence, model.temporal_phi)
+        radius and geometry), with the planner `planner`."""
+        return cls(
+            model.seed, model.n_cal, model.marginals, model.dependence, model.temporal_phi,
+            planner,
+        )  # fmt: skip
 
 
 def axis_law(scene: Scene, i: int, axis: int, rho: float, model: SceneModel):
@@ -76,7 +81,8 @@ def axis_law(scene: Scene, i: int, axis: int, rho: float, model: SceneModel):
 def scene_rule(
     condition: Condition, scene: Scene, model: SceneModel, combine: str = "product"
 ) -> SceneRule:
-    """The step rule of one condition on a scene: every axis's law and interface, the planner.
+    """The step rule of one condition on a scene: every axis's law and interface, the planner
+    (`model.planner`, built by `planners.base.make_planner`).
 
     Obstacle i's axis a is calibrated on its own stream (`calibration_normals`, key (i, a));
     obstacle 1's along-lane axis on section 4's, so that `crossing` is section 4. An axis
@@ -103,7 +109,8 @@ def scene_rule(
             pair.append(AxisModel(law, interface))
         axes.append(tuple(pair))
     robot = scene.robot
-    planner = ScenePlanner(
+    planner = make_planner(
+        model.planner,
         alpha=condition.alpha,
         radius=robot.radius,
         speed=robot.speed,

@@ -2,8 +2,10 @@
 
 `run_scene_trials` plays a scene's trials to their end: at each step every obstacle's
 estimators observe with this step's errors (per lane axis), the planner decides go or stop
-over all obstacles (`planners.scene.ScenePlanner`), the physics moves the bodies and reports
-each obstacle's discrete and swept contact, and a trial at the goal ends. An engine supplies
+over all obstacles (a registered `planners.base.Planner`, given the robot's state and each
+obstacle's forecast), the physics moves the bodies at the speeds it chose and reports each
+obstacle's discrete and swept contact, and a trial at the goal ends. A plug-in planner's
+plan is checked (`planners.base.check_plan`) before it is used. An engine supplies
 only the `ScenePhysics`: arrays of trials in NumPy (`sim.engines.scene_batch`) or one
 trial's pymunk bodies, one per obstacle (`sim.engines.scene_world`). With the scene
 `crossing` every operation is section 4's (`sim.engines.step`), in the same order on the
@@ -17,9 +19,10 @@ from typing import Protocol
 
 import numpy as np
 
-from estimators import Interface
+from estimators import INTERFACES, Interface
+from estimators.interfaces import check_prediction
 from estimators.laws import INDEPENDENT_IN_TIME, TemporalDependence
-from planners.scene import ScenePlan, ScenePlanner
+from planners.base import PLANNERS, Planner, RobotState, ScenePlan, check_plan, forecasts_of
 from sim.engines.scene_pipelines import CommonState, ObstacleMotion, axis_estimators
 from sim.model.outcomes import NO_COLLISION
 from sim.model.scene import Scene
@@ -117,14 +120,14 @@ class SceneRule:
 
     Attributes:
         axes: Per obstacle, the (along, across) `AxisModel` (across None: exact axis).
-        planner: The go/stop planner over all obstacles.
+        planner: The planner over all obstacles (`planners.base.Planner`).
         temporal: Dependence of injected errors across steps (each axis's driving normals).
         common: The robot's localisation error (`sim.model.scene.Common`), or None.
         dt: The control step [s].
     """
 
     axes: tuple[tuple[AxisModel, AxisModel | None], ...]
-    planner: ScenePlanner
+    planner: Planner
     temporal: TemporalDependence = INDEPENDENT_IN_TIME
     common: object = None
     dt: float = 0.0
@@ -186,11 +189,14 @@ class ScenePhysics(Protocol):
         """The across-lane offsets (n,) of the given obstacles (those that can leave their
         lane) [m]."""
 
-    def move(self, go: np.ndarray, moving: dict) -> tuple[np.ndarray, ...]:
+    def move(
+        self, go: np.ndarray, moving: dict, speed: np.ndarray | None = None
+    ) -> tuple[np.ndarray, ...]:
         """Advance one step; (u, offsets) after it and the (n, N) discrete and swept
         contact flags. `moving`: per accelerating obstacle, its (along, across) mean
         velocity over the step (2, n) and acceleration (2, n); the others keep their
-        speed along their lanes."""
+        speed along their lanes. `speed`: the robot's speed per trial this step [m/s]
+        (None: full speed where go, 0 elsewhere)."""
 
     def keep(self, running: np.ndarray) -> None:
         """Drop the trials whose flag is False."""
@@ -217,6 +223,10 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
     risk_sum, decisions = np.zeros(n), np.zeros(n, dtype=np.int32)
     plain = not rule.has_pipelines
     interfaces, motions = rule.interfaces, None
+    planner = rule.planner
+    foreign = PLANNERS.is_foreign(type(planner))  # its plans are checked at every step
+    checked = _foreign_interfaces(rule)  # and their laws
+    crossings, commit, radius = planner.crossings, planner.commit, planner.radius
     for k in range(robot.max_steps):
         if idx.size == 0:
             break
@@ -243,10 +253,34 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
             truth.append(t)
         if not plain:
             interfaces, motions = rule.interfaces_at(k), rule.motions_at(k)
-        plan = rule.planner.plan(interfaces, u, estimates, motions)
-        go = plan.go
+        forecasts = forecasts_of(crossings, commit, radius, interfaces, u, estimates, motions)
+        state = RobotState(u, robot.speed, robot.dt)
+        if foreign:
+            first = _first_index(draws) + int(idx[0])
+            with (
+                np.errstate(all="ignore"),
+                PLANNERS.guard(type(planner), f"at step {k} of trial {first}"),
+            ):
+                plan = planner.plan(state, forecasts)
+                check_plan(plan, idx.size, state.speed, n_obs)
+        elif checked:  # its bad values are reported once, as the plug-in's, not warned of
+            with (
+                np.errstate(all="ignore"),
+                INTERFACES.guard(_first_foreign(interfaces), f"at step {k}"),
+            ):
+                plan = planner.plan(state, forecasts)
+        else:
+            plan = planner.plan(state, forecasts)
+        if checked:
+            _check_interfaces(interfaces, plan, k)
+        go = plan.go if plan.speed is None else plan.go & (np.asarray(plan.speed) > 0.0)
         motion.draw(k, some)
-        u_after, offset_after, hit, hit_swept = physics.move(go, motion.step_velocity())
+        if plan.speed is None:
+            u_after, offset_after, hit, hit_swept = physics.move(go, motion.step_velocity())
+        else:
+            u_after, offset_after, hit, hit_swept = physics.move(
+                go, motion.step_velocity(), np.asarray(plan.speed, dtype=float)
+            )
         motion.advance()
         stops += ~go
         deciding = go & ~plan.committed
@@ -277,6 +311,43 @@ def run_scene_trials(draws, rule: SceneRule, physics: ScenePhysics, scene: Scene
     out.stop_steps[idx] = stops  # the trials that timed out
     out.go_risk_sum[:], out.go_decisions[:] = risk_sum, decisions
     return out
+
+
+def _first_index(draws) -> int:
+    """The batch index of the first trial of a set of draws (`SceneDraws` or
+    `OneSceneTrial`)."""
+    if hasattr(draws, "draws"):
+        return int(draws.draws.start) + int(draws.j)
+    return int(getattr(draws, "start", 0))
+
+
+def _foreign_interfaces(rule: SceneRule) -> bool:
+    """Whether any axis deploys a foreign interface (a plug-in's) at some step."""
+    return any(
+        INTERFACES.is_foreign(type(x))
+        for pair in rule.axes
+        for m in pair
+        if m is not None
+        for x in (m.interfaces or (m.interface,))
+    )
+
+
+def _check_interfaces(interfaces, plan: ScenePlan, k: int) -> None:
+    """Check the laws of the foreign interfaces of this step's plan (one line naming the
+    interface, its package and the step)."""
+    for (along, across), o in zip(interfaces, plan.obstacles, strict=True):
+        for interface, law in ((along, o.along), (across, o.across)):
+            if interface is not None and INTERFACES.is_foreign(type(interface)):
+                with INTERFACES.guard(type(interface), f"at step {k}"):
+                    check_prediction(law, o.tau, o.risk)
+
+
+def _first_foreign(interfaces) -> type:
+    """The class of the first foreign interface of a step's (along, across) pairs."""
+    return next(
+        type(x) for pair in interfaces for x in pair
+        if x is not None and INTERFACES.is_foreign(type(x))
+    )  # fmt: skip
 
 
 def _truth(i, offset, speed, across, motion, some):

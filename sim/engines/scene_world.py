@@ -119,8 +119,11 @@ class SceneWorld:
         vertices = [(p[0] + v.x, p[1] + v.y) for p in (start, end) for v in self._boxes[i]]
         return bool(self.frame.shape_query(pymunk.Poly(self._swept_body, vertices)))
 
-    def step(self, go: bool) -> None:
-        s = self.scene.robot.speed if go else 0.0
+    def step(self, go: bool, speed: float | None = None) -> None:
+        """Move every body by one control step; the robot at `speed` [m/s] if it goes
+        (None: its full speed)."""
+        full = self.scene.robot.speed if speed is None else speed
+        s = full if go else 0.0
         self.robot.velocity = (s * self.d[0], s * self.d[1])
         self.space.step(self.scene.robot.dt)
 
@@ -145,13 +148,13 @@ class SceneWorldPhysics:
     def across_offsets(self, obstacles):
         return {i: np.array([self.world.across_offset(i)]) for i in obstacles}
 
-    def move(self, go, moving=None):
+    def move(self, go, moving=None, speed=None):
         w = self.world
         moving = moving or {}
         start = [w.relative_position(i) for i in range(self.n)]
         for i, (v, _) in moving.items():
             w.set_lane_velocity(i, float(v[0][0]), float(v[1][0]))
-        w.step(bool(go[0]))
+        w.step(bool(go[0]), None if speed is None else float(speed[0]))
         touching = w.touching
         swept = []
         for i in range(self.n):

@@ -17,7 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
-from estimators import Interface
+from estimators import INTERFACES, Interface
+from estimators.interfaces import check_prediction
 from estimators.laws import INDEPENDENT_IN_TIME, TemporalDependence
 from planners import CrossingController
 from sim.model.outcomes import NO_COLLISION, TrialOutcomes
@@ -121,6 +122,7 @@ def run_trials(
     v = draws.obstacle_speed
     stops = np.zeros(n, dtype=np.int32)  # of the running trials
     latent = None  # driving normals of the previous step, for errors correlated in time
+    checked = INTERFACES.is_foreign(type(rule.interface))  # its laws checked at every step
     for k in range(scenario.max_steps):
         if idx.size == 0:
             break
@@ -129,7 +131,12 @@ def run_trials(
         latent = rule.temporal.advance(latent, z)
         e_p, e_v = rule.law.from_standard_normals(latent[0], latent[1])
         y_hat, v_hat = y + e_p, v[idx] + e_v
-        tau, prediction, risk, go = rule.controller.plan(rule.interface, x, y_hat, v_hat)
+        if checked:  # its bad values are reported once, as the plug-in's, not warned of
+            with np.errstate(all="ignore"), INTERFACES.guard(type(rule.interface), f"at step {k}"):
+                tau, prediction, risk, go = rule.controller.plan(rule.interface, x, y_hat, v_hat)
+                check_prediction(prediction, tau, risk)
+        else:
+            tau, prediction, risk, go = rule.controller.plan(rule.interface, x, y_hat, v_hat)
         x_after, y_after, hit, hit_swept = physics.move(go)
         stops += ~go
         if hit.any():

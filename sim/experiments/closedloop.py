@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from planners.base import DEFAULT_PLANNER
 from sim.engines import DEFAULT_CHUNK_TRIALS, ENGINES, run_batch
 from sim.engines.scene_run import SceneModel, run_scene_batch
 from sim.experiments import parameters as p
@@ -48,6 +49,7 @@ OPTIONS: tuple[Option, ...] = (
     p.TEMPORAL_PHI,
     p.SCENE,
     p.COMBINE,
+    p.PLANNER,
     Option("engine", "batch", "batch | pymunk", kind=str, parse=_engine, sweep=False),
     Option(
         "chunk_trials",
@@ -86,6 +88,7 @@ class ClosedLoopConfig(p.ClosedLoopModel):
     temporal_phi: float = _DEFAULT["temporal_phi"]  # AR(1) coefficient across steps
     scene: str = _DEFAULT["scene"]  # a scene's name or file ("": section 4's crossing)
     combine: str = _DEFAULT["combine"]  # how a scene's per-obstacle risks combine
+    planner: str = _DEFAULT["planner"]  # the registered planner (planners.base.PLANNERS)
 
     def __post_init__(self) -> None:
         """Refuse a value the options would refuse (ValueError naming the field and its
@@ -93,6 +96,7 @@ class ClosedLoopConfig(p.ClosedLoopModel):
         check_fields(self, OPTIONS)
         if not isinstance(self.scenario, CrossingScenario):
             raise ValueError(f"ClosedLoopConfig.scenario: {self.scenario!r} is not a scenario")
+        p.check_planner("ClosedLoopConfig.planner", self.planner)
 
     def conditions(self) -> list[Condition]:
         """rho-major, then interface, then alpha."""
@@ -105,9 +109,12 @@ class ClosedLoopConfig(p.ClosedLoopModel):
 
     def as_dict(self) -> dict:
         """The config as plain values; a scene's whole description when it has one (and
-        without the scene keys when it has none, as before scenes)."""
+        without the scene keys when it has none, as before scenes); the planner only when
+        it is not the default (the default's configs are as before planners)."""
         d = asdict(self)
         d["scenario"] = asdict(self.scenario)
+        if self.planner == DEFAULT_PLANNER:
+            del d["planner"]
         if not self.scene:
             del d["scene"], d["combine"]
         else:
@@ -120,6 +127,12 @@ class ClosedLoopConfig(p.ClosedLoopModel):
     def dt(self) -> float:
         """The control step of the trials [s] (the scene's robot's, with a scene)."""
         return self.scene_model().robot.dt if self.scene else self.scenario.dt
+
+    @property
+    def through_scene(self) -> bool:
+        """Whether section 4's crossing runs through the scene engine: without a scene,
+        under a planner other than go-stop (as the scene `crossing`, `crossing_scene`)."""
+        return not self.scene and self.planner != DEFAULT_PLANNER
 
     def scene_model(self):
         """The `Scene` of `scene`, its step limit from the scenario's when set apart from
@@ -174,16 +187,21 @@ def run_closedloop(
             condition of each rho (`sim.experiments.residuals`); the outcomes are the same
             with or without it. Without a scene the crossing is run once more for it,
             through the scene engine on the scene `crossing` (section 4 bit for bit).
+
+    Without a scene, under a planner other than go-stop, the crossing runs through the
+    scene engine as the scene `crossing` (`crossing_scene`): section 4's engines implement
+    go/stop only.
     """
     conditions = config.conditions()
     chunk = config.chunk_trials if config.engine == "batch" else TRIAL_BLOCK
     n = config.trials if trials is None else trials
-    if config.scene:
+    model = SceneModel.of(config.engine_model(), config.planner)
+    if config.scene or config.through_scene:
         scene_outcomes = run_scene_batch(
-            [(c, config.combine) for c in conditions],
+            [(c, config.combine if config.scene else "product") for c in conditions],
             n,
-            config.scene_model(),
-            SceneModel.of(config.engine_model()),
+            config.scene_model() if config.scene else crossing_scene(config),
+            model,
             first_trial=first_trial,
             chunk_trials=chunk,
             on_chunk=progress,
@@ -191,7 +209,8 @@ def run_closedloop(
             observers=None if residuals is None else residuals.observers(conditions),
         )
         outcomes = [o.crossing() for o in scene_outcomes]
-        return ClosedLoopResult(conditions, outcomes, scene_outcomes)
+        # the crossing run through the scene engine reports as the crossing (no obstacles)
+        return ClosedLoopResult(conditions, outcomes, scene_outcomes if config.scene else None)
     outcomes = run_batch(
         conditions,
         n,
@@ -202,21 +221,26 @@ def run_closedloop(
         model=config.engine_model(),
     )
     if residuals is not None:
-        first_of: dict[float, Condition] = {}
-        for c in conditions:
-            first_of.setdefault(c.rho, c)
-        firsts = list(first_of.values())
+        firsts = _firsts(conditions)
         run_scene_batch(
             [(c, "product") for c in firsts],
             n,
             residuals.scene,
-            SceneModel.of(config.engine_model()),
+            model,
             first_trial=first_trial,
             chunk_trials=chunk,
             engine=config.engine,
             observers=residuals.observers(firsts),
         )
     return ClosedLoopResult(conditions, outcomes)
+
+
+def _firsts(conditions: list[Condition]) -> list[Condition]:
+    """The first condition of each rho, in order."""
+    first_of: dict[float, Condition] = {}
+    for c in conditions:
+        first_of.setdefault(c.rho, c)
+    return list(first_of.values())
 
 
 def residual_log(config: ClosedLoopConfig) -> ResidualLog:

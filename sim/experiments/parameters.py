@@ -16,11 +16,18 @@ from estimators.interfaces import (
     canonical_interface_name,
 )
 from estimators.laws import make_error_law
+from planners.base import COMBINE as COMBINES
+from planners.base import (
+    DEFAULT_PLANNER,
+    PLANNERS,
+    available_planners,
+    unknown_planner,
+)
 from sim.engines.model import EngineModel
 from sim.errors import UsageError
 from sim.model.randomness import DEFAULT_SEED
 from sim.model.scenario import MAX_STEPS, PAPER_SCENARIO
-from sim.options import Option
+from sim.options import Option, Words
 
 PAPER_RHO = "-0.9,-0.6,-0.3,0,0.3,0.6,0.9"
 
@@ -54,16 +61,31 @@ def _every_interface() -> tuple[str, ...]:
     return (*PAPER_INTERFACES, *(n for n in names if n not in PAPER_INTERFACES))
 
 
-ALL_INTERFACES = _every_interface()
-INTERFACE_WORDS = {"all": ALL_INTERFACES, "paper": PAPER_INTERFACES}  # words for lists
+def _all_interfaces() -> tuple[str, ...]:
+    """The word ``all``: every registered interface, the plug-ins' included; refused while
+    an installed interface plug-in is broken, which it would otherwise leave out unseen."""
+    problems = INTERFACES.problems()
+    if problems:
+        raise UsageError(f"--interface all: {problems[0].line()}")
+    return _every_interface()
+
+
+INTERFACE_WORDS = Words({"all": _all_interfaces, "paper": lambda: PAPER_INTERFACES})
+
+
+def _interface_help() -> str:
+    return (
+        "interfaces, comma-separated: " + ", ".join(available_interfaces())
+        + f"; paper: the paper's four; all: every one (budget as budget:{ALL_BOUND:g}) but "
+        "tracker, which needs a scene whose obstacles have Kalman pipelines"
+    )  # fmt: skip
+
+
 RHO = Option("rho", PAPER_RHO, "error correlations", many=True, lo=-1.0, hi=1.0)
 INTERFACE = Option(
     "interface",
     ",".join(PAPER_INTERFACES),
-    "interfaces, comma-separated: "
-    + ", ".join(available_interfaces())
-    + f"; paper: the paper's four; all: every one (budget as budget:{ALL_BOUND:g}) but "
-    "tracker, which needs a scene whose obstacles have Kalman pipelines",
+    _interface_help,
     kind=str,
     many=True,
     parse=canonical_interface_name,
@@ -183,13 +205,21 @@ def _scene_text(text: str) -> str:
     return text
 
 
+def _scene_help() -> str:
+    """The --scene help, naming every scene by name (built-ins and plug-ins)."""
+    from sim.model.scenefile import pipeline_scene_names, scene_names
+
+    return (
+        f"a scene: a name ({', '.join(scene_names())}; with estimator pipelines: "
+        f"{', '.join(pipeline_scene_names())}) or a .toml file (SPEC sections 10 and 11); "
+        "none: section 4's crossing"
+    )
+
+
 SCENE = Option(
     "scene",
     "",
-    "a scene: a built-in name (crossing, two-lanes, diagonal, crosswalk, intersection, "
-    "shallow, platoon; with estimator pipelines: kalman-crossing, mismatched-crossing, "
-    "regimes-crossing, difference-crossing, common-two-lanes) or a .toml file (SPEC "
-    "sections 10 and 11); none: section 4's crossing",
+    _scene_help,
     kind=str,
     parse=_scene_text,
 )
@@ -198,8 +228,35 @@ COMBINE = Option(
     "product",
     "with --scene, how per-obstacle risks combine: product | union | max",
     kind=str,
-    parse=lambda text: _one_of(text, ("product", "union", "max")),
+    parse=lambda text: _one_of(text, COMBINES),
 )
+
+
+def _planner_name(text: str) -> str:
+    """A registered planner's name, else ValueError with the closest match."""
+    text = text.strip()
+    if text not in PLANNERS:
+        PLANNERS.get(text)  # a plug-in set aside raises its own line (PluginError)
+        raise ValueError(unknown_planner(text))
+    return text
+
+
+def _planner_help() -> str:
+    return (
+        "the planner that decides each step: " + ", ".join(available_planners())
+        + f" ({DEFAULT_PLANNER}: full speed or stop; speed: the fastest of a few speeds whose "
+        "risk is below alpha); another than go-stop runs the crossing through the scene "
+        "engine"
+    )  # fmt: skip
+
+
+def check_planner(where: str, name: str) -> None:
+    """Refuse a planner name the registry does not hold (ValueError naming `where`)."""
+    if not isinstance(name, str) or name not in PLANNERS:
+        raise ValueError(f"{where}: {unknown_planner(str(name))}")
+
+
+PLANNER = Option("planner", DEFAULT_PLANNER, _planner_help, kind=str, parse=_planner_name)
 # Options a scene file sets for itself: with --scene they must keep their defaults.
 SCENE_SETS = {
     "sigma_p": "obstacle.sigma_p",

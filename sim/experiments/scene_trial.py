@@ -30,12 +30,14 @@ import numpy as np
 
 from estimators import GaussianPrediction
 from estimators.plane import ellipse_quantile, lane_covariance, lane_region, to_world
+from planners.base import COMBINE, DEFAULT_PLANNER
 from sim.engines.scene_run import SceneModel, scene_rule
 from sim.engines.scene_step import SceneStep
 from sim.engines.scene_world import run_scene_world_trial
 from sim.experiments import parameters as p
 from sim.experiments import trial
 from sim.experiments.closedloop import outcome_dict
+from sim.experiments.residuals import crossing_scene
 from sim.experiments.trial import OPTIONS, TrialConfig
 from sim.model.deployment import Condition
 from sim.model.scene import REGIME_VALUES, Scene, crossing_point, lane_direction
@@ -59,25 +61,34 @@ class SceneTrialConfig(TrialConfig):
 
     scene: str = "crossing"  # a built-in scene's name or a scene file
     combine: str = "product"  # product | union | max
+    planner: str = DEFAULT_PLANNER  # the registered planner (planners.base.PLANNERS)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.scene, str) or not self.scene:
+        p.check_planner("SceneTrialConfig.planner", self.planner)
+        if not isinstance(self.scene, str) or (not self.scene and self.planner == DEFAULT_PLANNER):
             raise ValueError("SceneTrialConfig.scene: a scene's name or file is required")
-        if self.combine not in ("product", "union", "max"):
+        if self.combine not in COMBINE:
             raise ValueError(
                 f"SceneTrialConfig.combine: '{self.combine}' is not one of product, union, max"
             )
 
     def scene_model(self) -> Scene:
-        """The `Scene`, its step limit from --max-steps when that is not the default."""
+        """The `Scene`, its step limit from --max-steps when that is not the default;
+        without a scene (a planner other than go-stop), section 4's crossing of this config
+        as a scene (`sim.experiments.residuals.crossing_scene`)."""
+        if not self.scene:
+            return crossing_scene(self)
         return p.config_scene(self, OPTIONS, self.max_steps)
 
     def as_dict(self) -> dict:
-        """The config as plain values, the scene's whole description under `scene_model`."""
+        """The config as plain values, the scene's whole description under `scene_model`
+        (the planner only when it is not the default)."""
         from sim.model.scenefile import scene_description
 
         d = asdict(self)
+        if self.planner == DEFAULT_PLANNER:
+            del d["planner"]
         d["scene_model"] = scene_description(self.scene_model())
         return d
 
@@ -85,10 +96,13 @@ class SceneTrialConfig(TrialConfig):
 def config_from(values: dict) -> TrialConfig:
     """The config of checked option values of `trial`'s `OPTIONS`: a `SceneTrialConfig`
     with --scene, else the crossing's `TrialConfig` (`sim.experiments.trial.config_from`)."""
-    if not values["scene"]:
+    if not values["scene"] and values.get("planner", DEFAULT_PLANNER) == DEFAULT_PLANNER:
         return trial.config_from(values)
     fields = trial.checked_fields(values)
-    p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    if values["scene"]:
+        p.scene_of(values, OPTIONS)  # refused here, in one line, before any work
+    else:  # the crossing through the scene engine, as closedloop runs it
+        p.check_error_model(values)
     return SceneTrialConfig(**fields)
 
 
@@ -486,7 +500,7 @@ def replay_scene_trial(config: SceneTrialConfig) -> SceneTrialReplay:
         lanes=tuple(lane_direction(scene, i) for i in range(n)),
         switches=regime_switches(scene),
     )
-    model = SceneModel.of(config.engine_model())
+    model = SceneModel.of(config.engine_model(), config.planner)
     for name in config.interfaces:
         condition = Condition(config.rho, name, config.alpha)
         rule = scene_rule(condition, scene, model, config.combine)

@@ -14,23 +14,30 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from planners.base import COMBINE, DEFAULT_PLANNER
 from sim.engines.scene_run import SceneModel, run_scene_batch
+from sim.errors import UsageError
 from sim.experiments import parameters as p
 from sim.model.deployment import Condition
 from sim.model.outcomes import OUTCOME_COLUMNS, aggregate
 from sim.model.randomness import TRIAL_BLOCK
 from sim.model.scene import Scene
 from sim.model.scene_outcomes import SceneOutcomes, obstacle_statistics
-from sim.options import Option, check_fields, config_fields
+from sim.options import Option, Words, check_fields, config_fields
 
 TASK_TRIALS = 2 * TRIAL_BLOCK  # trials of one task [trials]
-COMBINES = ("product", "union", "max")
+COMBINES = COMBINE  # how per-obstacle risks combine
 
 
-def _builtin_names() -> tuple[str, ...]:
-    from sim.model.scenefile import builtin_scene_names
+def _study_names() -> tuple[str, ...]:
+    """The word ``all``: the built-in scenes, then the installed plug-ins' (`scene_names`);
+    refused while an installed scene plug-in is broken, which it would leave out unseen."""
+    from sim.model.scenefile import SCENES, scene_names
 
-    return builtin_scene_names()
+    problems = SCENES.problems()
+    if problems:
+        raise UsageError(f"--scenes all: {problems[0].line()}")
+    return scene_names()
 
 
 def _combine(text: str) -> str:
@@ -43,11 +50,12 @@ OPTIONS: tuple[Option, ...] = (
     Option(
         "scenes",
         "all",
-        "scenes, comma-separated: built-in names or .toml files; all: every built-in",
+        "scenes, comma-separated: names or .toml files; all: every built-in scene and every "
+        "installed plug-in's",
         kind=str,
         many=True,
         parse=p.SCENE.parse,
-        expand={"all": _builtin_names()},
+        expand=Words({"all": _study_names}),
     ),
     p.RHO.with_default("-0.9,0,0.9"),
     p.INTERFACE.with_default("paper"),
@@ -66,6 +74,7 @@ OPTIONS: tuple[Option, ...] = (
     p.MARGINALS,
     p.DEPENDENCE,
     p.TEMPORAL_PHI,
+    p.PLANNER,
 )
 _DEFAULT = {o.key: o.value for o in OPTIONS}
 
@@ -85,9 +94,11 @@ class ScenesConfig:
     marginals: str = _DEFAULT["marginals"]
     dependence: str = _DEFAULT["dependence"]
     temporal_phi: float = _DEFAULT["temporal_phi"]
+    planner: str = _DEFAULT["planner"]  # the registered planner (planners.base.PLANNERS)
 
     def __post_init__(self) -> None:
         check_fields(self, OPTIONS)
+        p.check_planner("ScenesConfig.planner", self.planner)
 
     def conditions(self) -> list[tuple[Condition, str]]:
         """rho-major, then interface, then combine."""
@@ -99,7 +110,10 @@ class ScenesConfig:
         ]
 
     def model(self) -> SceneModel:
-        return SceneModel(self.seed, self.n_cal, self.marginals, self.dependence, self.temporal_phi)
+        return SceneModel(
+            self.seed, self.n_cal, self.marginals, self.dependence, self.temporal_phi,
+            self.planner,
+        )  # fmt: skip
 
     def scene_models(self) -> list[Scene]:
         from sim.model.scenefile import load_scene
@@ -110,6 +124,8 @@ class ScenesConfig:
         from sim.model.scenefile import scene_description
 
         d = asdict(self)
+        if self.planner == DEFAULT_PLANNER:  # the default's configs are as before planners
+            del d["planner"]
         d["scenes"] = [scene_description(s) for s in self.scene_models()]
         return d
 

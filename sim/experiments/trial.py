@@ -40,9 +40,12 @@ OPTIONS: tuple[Option, ...] = (
     p.TEMPORAL_PHI,
     p.SCENE,
     p.COMBINE,
+    p.PLANNER,
 )
 _DEFAULT = {o.key: o.value for o in OPTIONS}
-SCENE_KEYS = ("scene", "combine")  # the options of a scene trial (`scene_trial`) only
+# the options of a scene trial (`scene_trial`) only: a planner other than go-stop runs the
+# crossing through the scene engine
+SCENE_KEYS = ("scene", "combine", "planner")
 # the fields of TrialConfig as `check_fields` checks them (one rho; max_steps a field)
 _FIELDS = tuple(
     replace(o, many=False) if o.key == "rho" else o for o in OPTIONS if o.key not in SCENE_KEYS

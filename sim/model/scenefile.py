@@ -53,7 +53,11 @@ obstacles and their regimes counted from 1 in the order written (``scene two.tom
 obstacle[2].heading: ...``, ``obstacle[1].regime[2].from_step: ...``). The built-in
 scenes are the files of `BUILTIN_SCENES_DIR`, one per name (``crossing`` is
 `CROSSING_SCENE`); the example pipeline scenes of `BUILTIN_PIPELINES_DIR` load by name
-too, but are not among `builtin_scene_names` (the scene study's list).
+too, but are not among `builtin_scene_names` (the scene study's list). Installed packages
+add scenes through entry points in the groups ``composim.scenes`` (among the study's
+scenes: `scene_names`) and ``composim.pipelines`` (scenes whose obstacles run estimator
+pipelines, beside the examples), each naming the path of a scene file (`SCENES`,
+`PIPELINE_SCENES`).
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ import tomllib
 from dataclasses import fields
 from pathlib import Path
 
+from estimators.registry import Registry
 from sim.errors import UsageError, shown
 from sim.io.rundir import to_toml
 from sim.model.scene import (
@@ -138,24 +143,88 @@ COMMON_KEYS = {"phi": NUMBER, "sigma": NUMBER}
 PIPELINE_ONLY = {key for keys in PIPELINE_KEYS.values() for key in keys}
 
 
+def _scene_files(folder: Path) -> list[Path]:
+    try:
+        return sorted(p for p in folder.glob("*.toml") if p.is_file())
+    except OSError:
+        return []
+
+
+def _plugin_scene(pipelines: bool):
+    """The check of a plug-in's scene: a path (str or path-like) of a scene file that
+    loads, with estimator pipelines (``composim.pipelines``) or without any
+    (``composim.scenes``)."""
+
+    def accept(name: str, value) -> Path:
+        if not isinstance(value, str | os.PathLike):
+            raise TypeError(f"{value!r} is not the path of a scene file")
+        path = Path(os.fspath(value))
+        if not path.is_absolute():  # it would depend on each process's working folder
+            raise ValueError(
+                f"'{shown(path)}' is a relative path; give an absolute one, such as "
+                "Path(__file__).parent / 'scene.toml'"
+            )
+        try:
+            scene = _load(path, f"plugin:{name}")
+        except UsageError as exc:
+            raise ValueError(str(exc)) from None
+        if scene.has_pipelines != pipelines:
+            group = "composim.scenes" if pipelines else "composim.pipelines"
+            what = "has no estimator pipelines" if pipelines else "has estimator pipelines"
+            raise ValueError(f"the scene {what}: declare it in {group}")
+        return path
+
+    return accept
+
+
+# The two groups share one namespace (`--scene NAME`): a plug-in of either group may not
+# take a name the other's built-ins hold, and a name both groups' plug-ins declare is
+# refused when it is asked for (`load_scene`).
+_BUILTIN_SCENES = {p.stem: p for p in _scene_files(BUILTIN_SCENES_DIR)}
+_BUILTIN_PIPELINES = {p.stem: p for p in _scene_files(BUILTIN_PIPELINES_DIR)}
+SCENES = Registry(
+    "composim.scenes",
+    "scene",
+    _plugin_scene(pipelines=False),
+    taken=lambda name: "a built-in pipeline scene" if name in _BUILTIN_PIPELINES else None,
+)
+PIPELINE_SCENES = Registry(
+    "composim.pipelines",
+    "pipeline scene",
+    _plugin_scene(pipelines=True),
+    taken=lambda name: "a built-in scene" if name in _BUILTIN_SCENES else None,
+)
+for _name, _path in _BUILTIN_SCENES.items():
+    SCENES.register(_name, _path)
+for _name, _path in _BUILTIN_PIPELINES.items():
+    PIPELINE_SCENES.register(_name, _path)
+
+
+def _names(registry: Registry, plugins: bool) -> list[str]:
+    return [n for n in registry if registry.is_plugin(n) == plugins]
+
+
 def builtin_scene_names() -> tuple[str, ...]:
     """The built-in scenes' names: `FIRST_BUILTIN`, then the others sorted."""
-    try:
-        names = [p.stem for p in BUILTIN_SCENES_DIR.glob("*.toml") if p.is_file()]
-    except OSError:
-        names = []
+    names = _names(SCENES, plugins=False)
     return tuple(sorted(names, key=lambda n: (n != FIRST_BUILTIN, n)))
+
+
+def scene_names() -> tuple[str, ...]:
+    """The scene study's scenes: the built-ins, then the installed plug-ins' (sorted)."""
+    return (*builtin_scene_names(), *sorted(_names(SCENES, plugins=True)))
 
 
 def builtin_pipeline_names() -> tuple[str, ...]:
     """The example pipeline scenes' names (section 11; `BUILTIN_PIPELINES_DIR`), sorted.
 
     `load_scene` takes them by name like the built-in scenes, after those."""
-    try:
-        names = [p.stem for p in BUILTIN_PIPELINES_DIR.glob("*.toml") if p.is_file()]
-    except OSError:
-        names = []
-    return tuple(sorted(names))
+    return tuple(sorted(_names(PIPELINE_SCENES, plugins=False)))
+
+
+def pipeline_scene_names() -> tuple[str, ...]:
+    """The pipeline scenes by name: the examples, then the installed plug-ins' (sorted)."""
+    return (*builtin_pipeline_names(), *sorted(_names(PIPELINE_SCENES, plugins=True)))
 
 
 def load_scene(text: str) -> Scene:
@@ -172,12 +241,20 @@ def load_scene(text: str) -> Scene:
             value out of range, naming the file and the key path.
     """
     text = os.fspath(text)
-    names, pipelines = builtin_scene_names(), builtin_pipeline_names()
+    names, pipelines = scene_names(), pipeline_scene_names()
     name = text.strip()
-    if name in names:
-        return _load(BUILTIN_SCENES_DIR / f"{name}.toml", f"built-in:{name}")
-    if name in pipelines:
-        return _load(BUILTIN_PIPELINES_DIR / f"{name}.toml", f"built-in:{name}")
+    held = [r for r in (SCENES, PIPELINE_SCENES) if name in r]
+    if len(held) == 2:
+        packages = " and ".join(f"'{r.origin(name).package}'" for r in held)
+        raise UsageError(f"scene '{shown(name)}' is declared by the plug-ins of {packages}")
+    if held:
+        registry = held[0]
+        kind = "plugin" if registry.is_plugin(name) else "built-in"
+        return _load(registry[name], f"{kind}:{name}")
+    for registry in (SCENES, PIPELINE_SCENES):
+        for problem in registry.problems():
+            if problem.name == name:
+                raise UsageError(problem.line())
     if not os.path.lexists(text):
         close = difflib.get_close_matches(name, [*names, *pipelines], n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""

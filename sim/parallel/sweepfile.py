@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from planners.base import DEFAULT_PLANNER
 from sim.errors import UsageError
 from sim.experiments.registry import sweepable
 from sim.io.rundir import to_toml
@@ -52,6 +53,9 @@ def parameters(experiment: str) -> tuple[Option, ...]:
 
 
 # Parameters of each experiment and how a sweep file spells their values.
+# Options that a resolved sweep leaves out at their default: added after sweep files, they
+# keep the config and hash of a sweep that does not use them (its --resume) as they were.
+LEFT_OUT_AT_DEFAULT = {"planner": DEFAULT_PLANNER}
 PARAMETERS: dict[str, dict[str, str]] = {
     e: {o.key: o.sweep_kind for o in parameters(e)} for e in EXPERIMENTS
 }
@@ -235,8 +239,11 @@ class _SweepReader:
         self.fixed: dict[str, str] = {}
         self.expanded: dict[str, tuple[str, ...]] = {}  # params set to a word such as 'all'
         self.defaulted: list[tuple[str, int]] = []  # (key, values) of the defaults taken
-        self.words = {  # words for lists of names (interface 'all', 'paper'), per key
-            o.key: dict(o.expand) for o in parameters(self.experiment) if o.expand and o.condition
+        self.words = {  # words for lists of names (interface 'all', 'paper'), per key; each
+            # list is made when a word is used (`all` holds the installed plug-ins')
+            o.key: o.expand
+            for o in parameters(self.experiment)
+            if o.expand and o.condition
         }
         for key, value in self.params.items():
             self.claim(key, f"params.{key}")
@@ -635,5 +642,9 @@ def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: 
             zips.append(columns)
         else:
             grid.update(columns)
-    params = {k: params[k] for k in PARAMETERS[experiment] if k in params}
+    params = {
+        k: params[k]
+        for k in PARAMETERS[experiment]
+        if k in params and not (k in LEFT_OUT_AT_DEFAULT and params[k] == LEFT_OUT_AT_DEFAULT[k])
+    }
     return {"experiment": experiment, "params": params, "grid": grid, "zip": zips}

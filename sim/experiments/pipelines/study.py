@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from planners.base import COMBINE
 from sim.engines.scene_run import SceneModel, run_scene_batch
 from sim.errors import UsageError
 from sim.experiments import parameters as p
@@ -36,7 +37,7 @@ from sim.model.scene_outcomes import SceneOutcomes, obstacle_statistics
 from sim.options import Option, check_fields, config_fields
 
 TASK_TRIALS = 10 * TRIAL_BLOCK  # trials of one task [trials] (a task builds its rules once)
-COMBINES = ("product", "union", "max")
+COMBINES = COMBINE  # how per-obstacle risks combine
 RHO = 0.0  # every condition's rho: pipelines make their own dependence
 OPENLOOP_LEVEL = 0.95  # the open loop's nominal coverage
 STUDY_INTERFACES = "independence,empirical,oracle,robust,tracker"
