@@ -95,10 +95,23 @@ def _is_long_sweep_of_stated_duration(words: list[str]) -> bool:
     return _sweep_work(name) > TRIALS_PER_MINUTE and _duration_stated(name)
 
 
+EXAMPLE_PLUGIN = "examples/plugin"  # the example plug-in, and the names of its parts
+EXAMPLE_PARTS = {"inflated", "margin", "busy-crossing"}
+
+
+def _needs_the_example_plugin(word: str) -> bool:
+    return EXAMPLE_PLUGIN in word or bool(EXAMPLE_PARTS & set(word.split(",")))
+
+
 # Lines of the README that are not run, each rule with its reason; the first that matches
 # a line's words (the program first) decides. Anything else is run.
 SKIPS: list[tuple[str, Callable[[list[str]], bool]]] = [
     ("runs the test suite, this test among them", lambda w: w[:2] == ["make", "test"]),
+    (
+        "installs or needs the example plug-in (tests/test_example_plugin.py runs these "
+        "in a venv of its own)",
+        lambda w: any(_needs_the_example_plugin(x) for x in w),
+    ),
     (
         "opens the Rerun viewer, a GUI",
         lambda w: Path(w[0]).name == "rerun" or "--view" in w,
@@ -142,6 +155,7 @@ def _fresh_clone(tmp_path: Path) -> Path:
         return [n for n in names if (Path(folder) / n / "manifest.json").is_file()]
 
     shutil.copytree(ROOT / "runs", here / "runs", ignore=runs_written_here)
+    shutil.copytree(ROOT / EXAMPLE_PLUGIN, here / EXAMPLE_PLUGIN, ignore=runs_written_here)
     bin_ = here / ".venv" / "bin"
     bin_.mkdir(parents=True)
     scripts = {
@@ -225,6 +239,7 @@ def test_the_skip_rules_name_what_they_should():
             or "--view" in words
             or "runs/large.toml" in words
             or _yours() & set(words)
+            or any(_needs_the_example_plugin(w) for w in words)
         ), (line, why)
     assert set(skipped.values()) == {why for why, _ in SKIPS}, "a rule that skips nothing"
     assert any(Path(shlex.split(line)[0]).name == "rerun" for line in skipped)
@@ -289,7 +304,9 @@ def test_every_command_runs_as_written_in_order_each_under_a_minute(tmp_path):
 def test_every_sweep_the_readme_shows_is_quick_or_its_duration_is_stated():
     shown = {words[1] for words in commands(README) if words[0] == "sweep"}
     assert shown, "the README shows no sweep"
-    for name in sorted(shown):
+    # the example plug-in's sweep loads only where the plug-in is installed: its size and
+    # time are tests/test_example_plugin.py's
+    for name in sorted(n for n in shown if not n.startswith(EXAMPLE_PLUGIN)):
         work = _sweep_work(name)
         if work <= TRIALS_PER_MINUTE:
             continue
