@@ -348,8 +348,8 @@ def parse_interface_name(name: str) -> tuple[str, float | None]:
     """
     kind, sep, arg = name.strip().partition(":")
     cls = INTERFACES.get(kind)
-    valid = ", ".join(available_interfaces())
     if cls is None:
+        valid = ", ".join(available_interfaces())
         close = difflib.get_close_matches(kind, list(INTERFACES), n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
         raise ValueError(f"unknown interface '{name}'{hint}; valid: {valid}")

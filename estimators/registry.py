@@ -4,9 +4,10 @@ A registry maps the names the command line accepts to the parts behind them. com
 own parts register on import, through `Registry.register`; any installed package adds parts
 of its own by declaring entry points in the registry's group (``composim.interfaces``,
 ``composim.planners``, ``composim.scenes``, ``composim.pipelines``), and the registry loads
-them through the same `register` the first time anything looks a name up, in whichever
-process looks: the command line, a worker process, a Dask worker. Nothing is read before
-that, and the installed packages' entry points are read once per process for every group.
+them through the same `register` the first time anything looks up a name that is not a
+built-in's (or lists the names), in whichever process looks: the command line, a worker
+process, a Dask worker. Nothing is read before that, and the installed packages' entry
+points are read once per process for every group.
 
 A plug-in that cannot be used (its import raises, its object is not the kind of part the
 registry holds or fails the registry's check, its name is a built-in's or another
@@ -196,6 +197,8 @@ class Registry(Mapping):
         self._problems[key] = Problem(self.group, name, origin, reason)
 
     def __getitem__(self, name: str) -> Any:
+        if self._origins.get(name, False) is None:  # a built-in: no plug-in can take it
+            return self._parts[name]
         self._load()
         try:
             return self._parts[name]
@@ -206,6 +209,8 @@ class Registry(Mapping):
             raise
 
     def __contains__(self, name: object) -> bool:
+        if self._origins.get(name, False) is None:  # a built-in's name
+            return True
         self._load()
         return name in self._parts
 

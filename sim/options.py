@@ -185,6 +185,9 @@ class Words(Mapping):
     def __getitem__(self, word: str) -> tuple:
         return self._words[word]()
 
+    def __contains__(self, word: object) -> bool:  # without making the list
+        return word in self._words
+
     def __iter__(self):
         return iter(self._words)
 
