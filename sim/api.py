@@ -449,19 +449,13 @@ def _trial_replay(experiment, trial: int, names, rho, alpha):
         trials.TrialConfig.of_closedloop(config, rho=rho, alpha=alpha, index=int(trial)),
         interfaces=tuple(interfaces),
     )
-    if not _through_scene(config):
+    if not config.on_scene_engine:
         return trials.replay_trial(base)
     from sim.experiments.scene_trial import SceneTrialConfig, replay_scene_trial
 
     shared = {k: getattr(base, k) for k in trials.TrialConfig.__dataclass_fields__}
     own = {k: getattr(config, k) for k in ("scene", "combine", "planner")}
     return replay_scene_trial(SceneTrialConfig(**shared, **own))
-
-
-def _through_scene(config: ClosedLoopConfig) -> bool:
-    """Whether the experiment's trials run through the scene engine (a scene, or a
-    planner other than go-stop), as `composim trial` then replays them."""
-    return bool(config.scene) or config.through_scene
 
 
 def replay(
@@ -499,7 +493,7 @@ def replay(
         raise OptionError(f"--interface: replay takes one interface, not {name!r}")
     r = _trial_replay(experiment, trial, name, rho, alpha)
     ((name, one_run),) = r.runs.items()
-    if _through_scene(config):
+    if config.on_scene_engine:
         from sim.experiments.scene_trial import step_row
 
         steps = [step_row(s) for s in one_run.steps]
@@ -577,7 +571,7 @@ def record(
     target = Path(os.fspath(path))
     _check_recording_path(target, force)
     r = _trial_replay(experiment, trial, interface, rho, alpha)
-    if _through_scene(_config(experiment)):
+    if _config(experiment).on_scene_engine:
         from viz.recordings.scene_trial import record_scene_trial as write
     else:
         from viz.recordings.trial import record_trial as write

@@ -45,6 +45,22 @@ def cli_here(capsys):
     return run
 
 
+def _assert_usage_error(status, out, err):
+    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
+    assert status == 2, err
+    assert err.startswith("composim: error: "), err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert "Traceback" not in err
+    assert out == ""
+
+
+@pytest.fixture
+def assert_usage_error():
+    """The check of a refused command's (status, stdout, stderr), as `cli_here` returns
+    them: exit 2, one `composim: error:` line, no traceback, nothing on stdout."""
+    return _assert_usage_error
+
+
 @pytest.fixture(scope="session")
 def cli_many():
     """Run many `composim` invocations, a few subprocesses at a time.

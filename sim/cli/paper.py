@@ -19,7 +19,7 @@ from sim.experiments.paper import PaperConfig, PaperRun, compute, timed
 from sim.io.formats import to_csv
 from sim.io.results import RESULTS
 from sim.io.rundir import RunDirectory
-from sim.parallel.pool import abandon, worker_pool
+from sim.parallel.pool import pool_for
 
 
 class StageLog:
@@ -153,8 +153,7 @@ def run_paper(
     manifest.
     """
     log = log or StageLog(quiet=True)
-    executor = worker_pool(workers)
-    try:
+    with pool_for(workers) as executor:  # interrupted or failed: workers not waited for
         paper = compute(config, executor, log)
         results = paper.results
         # the longer job first: the extension figures, then the paper's
@@ -177,10 +176,6 @@ def run_paper(
             for name, data in pngs.items():
                 run.write_bytes(f"{folder}{name}", data)
             log.done(stage, paper.timings[stage], ", ".join(pngs))
-    except BaseException:
-        abandon(executor)  # interrupted (Ctrl-C, SIGTERM) or failed: do not wait for workers
-        raise
-    executor.shutdown()
     for stage, seconds in paper.timings.items():
         run.timing(stage, seconds)
     return paper

@@ -10,7 +10,7 @@ from sim.cli.common import check_format, config_of, emit, log, open_run, progres
 from sim.experiments.pipelines import study as ps
 from sim.experiments.pipelines import variants as pv
 from sim.io.formats import fixed, markdown_table, to_csv, to_json, to_table
-from sim.parallel.pool import abandon, worker_pool
+from sim.parallel.pool import pool_for
 
 
 def _ran(r: dict, render, key: str) -> str:
@@ -340,15 +340,10 @@ def cmd_pipelines(args) -> int:
     t0 = time.perf_counter()
     planned = ps.variant_runs(config)
     total = config.trials * sum(scene is not None for _, _, scene, _ in planned)
-    executor = worker_pool(workers)
-    try:
+    with pool_for(workers) as executor:
         study = ps.run_pipelines(config, executor.submit, progress("pipelines", total))
         elapsed = time.perf_counter() - t0
         emit_study(args, run, study, config, elapsed, workers)
-    except BaseException:
-        abandon(executor)
-        raise
-    executor.shutdown()
     return 0
 
 

@@ -10,7 +10,7 @@ from sim.cli.columns import maybe
 from sim.cli.common import check_format, config_of, emit, log, open_run, progress
 from sim.experiments import scenes
 from sim.io.formats import fixed, percent, to_csv, to_json, to_table
-from sim.parallel.pool import abandon, worker_pool
+from sim.parallel.pool import pool_for
 
 COLUMNS = [
     ("scene", lambda r: r["scene"]),
@@ -82,13 +82,8 @@ def cmd_scenes(args) -> int:
     run = open_run(args, "scenes", config.as_dict())
     t0 = time.perf_counter()
     total = config.trials * len(config.scenes)
-    executor = worker_pool(workers)
-    try:
+    with pool_for(workers) as executor:
         study = scenes.run_scenes(config, executor.submit, progress("scenes", total))
-    except BaseException:
-        abandon(executor)
-        raise
-    executor.shutdown()
     elapsed = time.perf_counter() - t0
     n = total * len(study.conditions)
     log(f"scenes: {n} trial-conditions in {elapsed:.2f} s ({workers} workers)")

@@ -113,8 +113,7 @@ class ClosedLoopConfig(p.ClosedLoopModel):
         it is not the default (the default's configs are as before planners)."""
         d = asdict(self)
         d["scenario"] = asdict(self.scenario)
-        if self.planner == DEFAULT_PLANNER:
-            del d["planner"]
+        p.without_defaults_left_out(d)
         if not self.scene:
             del d["scene"], d["combine"]
         else:
@@ -133,6 +132,11 @@ class ClosedLoopConfig(p.ClosedLoopModel):
         """Whether section 4's crossing runs through the scene engine: without a scene,
         under a planner other than go-stop (as the scene `crossing`, `crossing_scene`)."""
         return not self.scene and self.planner != DEFAULT_PLANNER
+
+    @property
+    def on_scene_engine(self) -> bool:
+        """Whether the trials run through the scene engine: a scene, or `through_scene`."""
+        return bool(self.scene) or self.through_scene
 
     def scene_model(self):
         """The `Scene` of `scene`, its step limit from the scenario's when set apart from
@@ -196,7 +200,7 @@ def run_closedloop(
     chunk = config.chunk_trials if config.engine == "batch" else TRIAL_BLOCK
     n = config.trials if trials is None else trials
     model = SceneModel.of(config.engine_model(), config.planner)
-    if config.scene or config.through_scene:
+    if config.on_scene_engine:
         scene_outcomes = run_scene_batch(
             [(c, config.combine if config.scene else "product") for c in conditions],
             n,

@@ -257,6 +257,20 @@ def check_planner(where: str, name: str) -> None:
 
 
 PLANNER = Option("planner", DEFAULT_PLANNER, _planner_help, kind=str, parse=_planner_name)
+# Options a config (and a resolved sweep) writes only away from their default: added after
+# configs were pinned, they leave a config that does not use them as it was (and a sweep's
+# hash, which its --resume checks).
+LEFT_OUT_AT_DEFAULT = {PLANNER.key: PLANNER.default}
+
+
+def without_defaults_left_out(d: dict) -> dict:
+    """`d` without the `LEFT_OUT_AT_DEFAULT` keys that hold their default (in place)."""
+    for key, default in LEFT_OUT_AT_DEFAULT.items():
+        if key in d and d[key] == default:
+            del d[key]
+    return d
+
+
 # Options a scene file sets for itself: with --scene they must keep their defaults.
 SCENE_SETS = {
     "sigma_p": "obstacle.sigma_p",

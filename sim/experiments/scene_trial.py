@@ -87,8 +87,7 @@ class SceneTrialConfig(TrialConfig):
         from sim.model.scenefile import scene_description
 
         d = asdict(self)
-        if self.planner == DEFAULT_PLANNER:
-            del d["planner"]
+        p.without_defaults_left_out(d)
         d["scene_model"] = scene_description(self.scene_model())
         return d
 

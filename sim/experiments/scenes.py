@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from planners.base import COMBINE, DEFAULT_PLANNER
+from planners.base import COMBINE
 from sim.engines.scene_run import SceneModel, run_scene_batch
 from sim.errors import UsageError
 from sim.experiments import parameters as p
@@ -124,8 +124,7 @@ class ScenesConfig:
         from sim.model.scenefile import scene_description
 
         d = asdict(self)
-        if self.planner == DEFAULT_PLANNER:  # the default's configs are as before planners
-            del d["planner"]
+        p.without_defaults_left_out(d)
         d["scenes"] = [scene_description(s) for s in self.scene_models()]
         return d
 

@@ -40,6 +40,20 @@ def worker_pool(workers: int, mp_context=None) -> Executor:
     return Inline() if workers <= 1 else process_pool(workers, mp_context)
 
 
+@contextlib.contextmanager
+def pool_for(workers: int):
+    """`worker_pool(workers)` for a `with` block: shut down (waiting for its work) when the
+    block ends, abandoned (`abandon`: its workers ended at once) when the block is
+    interrupted (Ctrl-C, SIGTERM) or fails."""
+    executor = worker_pool(workers)
+    try:
+        yield executor
+    except BaseException:
+        abandon(executor)
+        raise
+    executor.shutdown()
+
+
 def process_pool(workers: int, mp_context=None) -> ProcessPoolExecutor:
     """A pool of `workers` processes under the signal policy above."""
     start_helpers(mp_context)

@@ -32,8 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from planners.base import DEFAULT_PLANNER
 from sim.errors import UsageError
+from sim.experiments.parameters import without_defaults_left_out
 from sim.experiments.registry import sweepable
 from sim.io.rundir import to_toml
 from sim.options import INTEGER, NAME, NUMBER, Option
@@ -53,9 +53,6 @@ def parameters(experiment: str) -> tuple[Option, ...]:
 
 
 # Parameters of each experiment and how a sweep file spells their values.
-# Options that a resolved sweep leaves out at their default: added after sweep files, they
-# keep the config and hash of a sweep that does not use them (its --resume) as they were.
-LEFT_OUT_AT_DEFAULT = {"planner": DEFAULT_PLANNER}
 PARAMETERS: dict[str, dict[str, str]] = {
     e: {o.key: o.sweep_kind for o in parameters(e)} for e in EXPERIMENTS
 }
@@ -642,9 +639,7 @@ def _resolve(experiment: str, points: list[GridPoint], axes: list[_Axis], name: 
             zips.append(columns)
         else:
             grid.update(columns)
-    params = {
-        k: params[k]
-        for k in PARAMETERS[experiment]
-        if k in params and not (k in LEFT_OUT_AT_DEFAULT and params[k] == LEFT_OUT_AT_DEFAULT[k])
-    }
+    params = without_defaults_left_out(
+        {k: params[k] for k in PARAMETERS[experiment] if k in params}
+    )
     return {"experiment": experiment, "params": params, "grid": grid, "zip": zips}

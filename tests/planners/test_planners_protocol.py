@@ -359,17 +359,8 @@ def test_registry_accepts_only_concrete_planner_classes_of_their_name():
 # ------------------------------------------------------------------ command line
 
 
-def assert_usage_error(status, out, err):
-    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
-    assert status == 2, err
-    assert err.startswith("composim: error: "), err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    assert "Traceback" not in err
-    assert out == ""
-
-
 @pytest.mark.parametrize("command", ["closedloop", "trial", "scenes"])
-def test_unknown_planner_is_one_line_with_a_hint(cli_here, command):
+def test_unknown_planner_is_one_line_with_a_hint(cli_here, command, assert_usage_error):
     status, out, err = cli_here(command, "--planner", "nosuch")
     assert_usage_error(status, out, err)
     assert "--planner" in err and "go-stop" in err and "speed" in err

@@ -87,20 +87,7 @@ def log_pipeline_world(log, replay, view: SceneView, longest, i: int) -> None:
     mean = to_view(replay, [o.estimate for o in obs])
     cov = cov_to_view(replay, [o.pipeline.estimate_cov for o in obs])
     region = region_strips(mean, cov, [o.pipeline.estimate_rank for o in obs], view.world_ppu)
-    log.send_columns(
-        f"{e}/estimate/region",
-        indexes=index,
-        columns=[
-            *rr.LineStrips2D.columns(strips=[s for row in region for s in row]).partition(
-                np.array([len(row) for row in region], dtype=np.int32)
-            ),
-            *rr.LineStrips2D.columns(
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 1.5 / view.world_ppu, np.float32),
-                draw_order=np.full(n, 4.5, np.float32),
-            ),
-        ],
-    )
+    _send_strip_rows(log, f"{e}/estimate/region", index, region, 1.5 / view.world_ppu, 4.5)
     if replay.scene.obstacles[i].regimes:
         half = replay.scene.obstacles[i].w
         ppu = view.world_ppu
@@ -170,6 +157,26 @@ def _log_detections(log, replay, view: SceneView, entity: str, detections) -> No
     )
 
 
+def _send_strip_rows(log, entity: str, index, rows, radius: float, order: float) -> None:
+    """Per step, a row of strips drawn in the estimate's colour (the published region, the
+    reported marginals): `rows[k]` the strips of step k."""
+    n = len(rows)
+    log.send_columns(
+        entity,
+        indexes=index,
+        columns=[
+            *rr.LineStrips2D.columns(strips=[s for row in rows for s in row]).partition(
+                np.array([len(row) for row in rows], dtype=np.int32)
+            ),
+            *rr.LineStrips2D.columns(
+                colors=packed(ESTIMATE, n),
+                radii=np.full(n, radius, np.float32),
+                draw_order=np.full(n, order, np.float32),
+            ),
+        ],
+    )
+
+
 def _matrix(c) -> np.ndarray:
     return np.array([[c[0], c[1]], [c[1], c[2]]], dtype=float)
 
@@ -213,20 +220,7 @@ def log_error_plane(log, replay, plane: ErrorPlane) -> None:
     dash = 6.0 / plane.ppu
     cache: dict[bytes, list] = {}
     dashes = [cache.setdefault(strip.tobytes(), dashed(strip, dash)) for strip in reported]
-    log.send_columns(
-        f"errors/reported/{k}",
-        indexes=index,
-        columns=[
-            *rr.LineStrips2D.columns(strips=[d for row in dashes for d in row]).partition(
-                np.array([len(row) for row in dashes], dtype=np.int32)
-            ),
-            *rr.LineStrips2D.columns(
-                colors=packed(ESTIMATE, n),
-                radii=np.full(n, 1.6 / plane.ppu, np.float32),
-                draw_order=np.full(n, 6.0, np.float32),
-            ),
-        ],
-    )
+    _send_strip_rows(log, f"errors/reported/{k}", index, dashes, 1.6 / plane.ppu, 6.0)
     for j, (name, run) in enumerate(replay.runs.items()):
         covs = np.array(
             [s.obstacles[plane.obstacle].pipeline.axes[plane.axis].assumed_cov for s in run.steps]

@@ -87,17 +87,8 @@ SPECIFIC = {
 CASES = [(cmd, args) for cmd in SPECIFIC for args in COMMON + SPECIFIC[cmd]]
 
 
-def assert_usage_error(status, out, err):
-    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
-    assert status == 2, err
-    assert err.startswith("composim: error: "), err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    assert "Traceback" not in err
-    assert out == ""
-
-
 @pytest.mark.parametrize("case", CASES, ids=[f"{c} {' '.join(a)}" for c, a in CASES])
-def test_bad_input_exits_2_with_one_error_line(case, cli_here):
+def test_bad_input_exits_2_with_one_error_line(case, cli_here, assert_usage_error):
     """Every bad value of every command: exit 2 and one clear line, naming the option."""
     cmd, args = case
     status, out, err = cli_here(cmd, *args)
@@ -107,7 +98,7 @@ def test_bad_input_exits_2_with_one_error_line(case, cli_here):
         assert option in err, err
 
 
-def test_bad_input_in_a_real_process(cli_many):
+def test_bad_input_in_a_real_process(cli_many, assert_usage_error):
     """Through `python -m sim.cli` (a sample of the matrix): exit 2, one line, no traceback."""
     sample = [
         ("openloop", "--interface=budget:1.5"),

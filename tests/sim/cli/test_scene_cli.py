@@ -16,15 +16,6 @@ from sim.model.scenefile import builtin_scene_names, load_scene
 SMALL = ("--trials", "200", "--rho=-0.9,0,0.9", "--interface", "all")
 
 
-def assert_usage_error(status, out, err):
-    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
-    assert status == 2, err
-    assert err.startswith("composim: error: "), err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    assert "Traceback" not in err
-    assert out == ""
-
-
 CROSSING_CASES = {  # (options, formats compared)
     "all interfaces": (SMALL, ("csv", "json")),
     "laws, alphas, seed, steps": (
@@ -126,7 +117,7 @@ def bad_args(case: str, typo_scene: str) -> tuple[str, ...]:
 
 
 @pytest.mark.parametrize("case", list(BAD))
-def test_bad_scene_input_is_one_line_and_exit_2(case, cli_here, typo_scene):
+def test_bad_scene_input_is_one_line_and_exit_2(case, cli_here, typo_scene, assert_usage_error):
     """An unknown scene name, a scene file with an unknown key, --sigma-p beside --scene
     (the scene file sets it) and an unknown --combine: exit 2, one line naming the
     problem, no traceback, nothing on stdout."""
@@ -136,7 +127,7 @@ def test_bad_scene_input_is_one_line_and_exit_2(case, cli_here, typo_scene):
         assert word in err, (case, err)
 
 
-def test_bad_scene_input_in_a_real_process(cli_many, typo_scene):
+def test_bad_scene_input_in_a_real_process(cli_many, typo_scene, assert_usage_error):
     """Through `python -m sim.cli` (a sample of the cases): the same one line and exit 2."""
     sample = ["unknown key", "combine"]
     results = cli_many([bad_args(case, typo_scene) for case in sample], workers=2)

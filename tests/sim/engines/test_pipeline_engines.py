@@ -704,15 +704,6 @@ def test_the_common_error_correlates_the_two_lanes():
 # -------------------------------------------------------------------- bad parameters: exit 2
 
 
-def assert_usage_error(status, out, err):
-    """Exit 2, exactly one stderr line starting `composim: error: `, no traceback, no stdout."""
-    assert status == 2, err
-    assert err.startswith("composim: error: "), err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    assert "Traceback" not in err
-    assert out == ""
-
-
 def edited(example: str, old: str, new: str) -> str:
     text = (PIPELINES_DIR / f"{example}.toml").read_text(encoding="utf-8")
     assert old in text, (example, old)
@@ -821,7 +812,7 @@ def bad_file_args(case: str, tmp_path) -> tuple[str, ...]:
 
 
 @pytest.mark.parametrize("case", list(BAD_FILES))
-def test_bad_pipeline_file_is_one_line_and_exit_2(case, cli_here, tmp_path):
+def test_bad_pipeline_file_is_one_line_and_exit_2(case, cli_here, tmp_path, assert_usage_error):
     status, out, err = cli_here(*bad_file_args(case, tmp_path))
     assert_usage_error(status, out, err)
     for word in BAD_FILES[case][1]:
@@ -829,7 +820,7 @@ def test_bad_pipeline_file_is_one_line_and_exit_2(case, cli_here, tmp_path):
 
 
 @pytest.mark.parametrize("case", list(BAD_OPTIONS))
-def test_bad_pipeline_options_are_one_line_and_exit_2(case, cli_here, tmp_path):
+def test_bad_pipeline_options_are_one_line_and_exit_2(case, cli_here, tmp_path, assert_usage_error):
     mixed = tmp_path / "mixed.toml"
     mixed.write_text(MIXED, encoding="utf-8")
     args, words = BAD_OPTIONS[case]
@@ -842,7 +833,9 @@ def test_bad_pipeline_options_are_one_line_and_exit_2(case, cli_here, tmp_path):
         assert word in err, (case, err)
 
 
-def test_a_sweep_with_a_step_limit_below_a_regime_is_one_line(cli_here, tmp_path):
+def test_a_sweep_with_a_step_limit_below_a_regime_is_one_line(
+    cli_here, tmp_path, assert_usage_error
+):
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(
         'experiment = "closedloop"\n[params]\ntrials = 20\nmax_steps = 10\n'
@@ -854,7 +847,7 @@ def test_a_sweep_with_a_step_limit_below_a_regime_is_one_line(cli_here, tmp_path
     assert "max_steps" in err and "rain" in err, err
 
 
-def test_bad_pipeline_input_in_a_real_process(cli_many, tmp_path):
+def test_bad_pipeline_input_in_a_real_process(cli_many, tmp_path, assert_usage_error):
     """Through `python -m sim.cli`: the same one line and exit 2."""
     runs = [
         bad_file_args("window 0", tmp_path),

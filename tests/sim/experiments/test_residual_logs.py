@@ -78,15 +78,6 @@ sigma_v = [0.20, 0.0]
 """
 
 
-def assert_usage_error(status, out, err):
-    """Exit 2, exactly one stderr line `composim: error: ...`, no traceback, no stdout."""
-    assert status == 2, err
-    assert err.startswith("composim: error: "), err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    assert "Traceback" not in err
-    assert out == ""
-
-
 def read_log(path) -> pa.Table:
     """A residual log as pyarrow reads it (CSV: regime as text, empty cells as null)."""
     if str(path).endswith(".parquet"):
@@ -431,7 +422,7 @@ def leftovers(folder) -> list[str]:
     return sorted(n for n in os.listdir(folder) if n.endswith(".part"))
 
 
-def test_refusals(cli_here, tmp_path):
+def test_refusals(cli_here, tmp_path, assert_usage_error):
     """A bad extension, an existing file without --force, a file that is not composim's
     log even with --force, a directory, a link, a path inside --out, a path the system
     cannot write (under a file, a name too long, its temporary name too long, 15 bytes
